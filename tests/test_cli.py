@@ -36,7 +36,7 @@ def case(tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("case")
     mesh = root / "character.glb"
     shutil.copy(CHARACTER, mesh)
-    (root / "Textures").mkdir()
+    shutil.copytree(CHARACTER.parent / "Textures", root / "Textures")  # the GLB's texture is an external file
     asset = load_asset(mesh)
     gt = root / "no-antenna.glb"
     write_scene({p.name: p.mesh for p in asset.parts if p.name != "antenna"}, gt)
@@ -208,8 +208,8 @@ def expect_error(argv, capsys, out: Path, inputs: Path, match: str):
     assert digest(inputs) == before  # inputs untouched
 
 
-@pytest.mark.parametrize("kind, match", [("corrupt", "cannot read mesh corrupt.glb"),
-                                         ("empty", "holds no triangles"), ("nan", "NaN"),
+@pytest.mark.parametrize("kind, match", [("corrupt", "corrupt.glb is truncated"),
+                                         ("empty", "empty.obj is empty (0 bytes)"), ("nan", "NaN"),
                                          ("points", "holds no triangles"),
                                          ("unsupported", "unsupported mesh format '.fbx'"),
                                          ("missing", "mesh file not found")])
@@ -257,7 +257,7 @@ def test_edit_bad_options(case, tmp_path, capsys):
     expect_error(["edit", case["mesh"], "--masks", "auto", "--edited-views", case["edited"], "--out", out],
                  capsys, out, case["root"], "--regions grounded")
     expect_error(base + ["--edited-views", case["edited"], "--out", case["mesh"]], capsys,
-                 tmp_path / "never.glb", case["root"], "must not be the input")
+                 tmp_path / "never.glb", case["root"], "would overwrite the input")
 
 
 @pytest.mark.parametrize("argv", [["--theta", "2"], ["--resolution", "0"], ["--dilation", "-1"],
@@ -273,7 +273,7 @@ def test_render_errors(case, tmp_path, capsys):
     out = tmp_path / "views"
     expect_error(["render", case["mesh"], "--out", out, "--rig", "six"], capsys, out, case["root"],
                  "rig must be 'four' or 'orbit:N'")
-    expect_error(["render", bad_mesh(tmp_path, "corrupt"), "--out", out], capsys, out, tmp_path, "cannot read mesh")
+    expect_error(["render", bad_mesh(tmp_path, "corrupt"), "--out", out], capsys, out, tmp_path, "is truncated")
 
 
 # ----------------------------------------------------------------------------------------------- console script

@@ -193,7 +193,7 @@ def test_bad_files(views, tmp_path):
     with pytest.raises(ViewsError, match="64×32, expected 64×64"):
         read_views(folder2)
     (folder2 / "cameras.json").write_text("{not json")
-    with pytest.raises(ViewsError, match="not a valid cameras file"):
+    with pytest.raises(ViewsError, match="cameras.json is not valid JSON .line 1, column 2"):
         read_views(folder2)
     meta = json.loads((folder / "cameras.json").read_text())
     meta["convention"] = "opencv"
@@ -203,7 +203,7 @@ def test_bad_files(views, tmp_path):
     del meta["views"]
     meta["convention"] = CONVENTION
     (folder / "cameras.json").write_text(json.dumps(meta))
-    with pytest.raises(ViewsError, match="not a valid cameras file"):
+    with pytest.raises(ViewsError, match="not a valid cameras file: missing key .views."):
         read_cameras(folder)
 
 

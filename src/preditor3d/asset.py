@@ -172,17 +172,28 @@ def flatten_parts(scene: trimesh.Scene) -> list[Part]:
 
 def load_asset(path: str | Path, frame: Frame | None = None) -> Asset:
     """Load a mesh file into an :class:`Asset`. ``frame`` overrides the normalisation (to process an
-    edited mesh in another mesh's unit frame). Raises :class:`MeshError` with a one-line reason."""
+    edited mesh in another mesh's unit frame). Raises :class:`MeshError` with a one-line reason: the
+    container is checked first (:func:`~preditor3d.meshfiles.check_readable`), so a compressed glTF or a
+    missing material is refused instead of read as something else."""
+    from .meshfiles import MeshFileError, check_readable
+
     path = Path(path)
     if not path.is_file():
-        raise MeshError(f"mesh file not found: {path}")
+        raise MeshError(f"mesh file not found: {path}" if not path.is_dir() else f"{path} is a folder, not a mesh file")
     if path.suffix.lower() not in SUPPORTED_SUFFIXES:
         raise MeshError(f"unsupported mesh format {path.suffix!r} ({path.name}); use one of "
                         f"{', '.join(SUPPORTED_SUFFIXES)}")
     try:
+        check_readable(path)
+    except MeshFileError as exc:
+        raise MeshError(str(exc)) from None
+    try:
         scene = trimesh.load(str(path), process=False, force="scene")
+    except (MemoryError, KeyboardInterrupt):
+        raise
     except Exception as exc:  # trimesh raises many kinds on corrupt input
-        raise MeshError(f"cannot read mesh {path.name}: {type(exc).__name__}: {exc}".splitlines()[0]) from None
+        raise MeshError(f"cannot read {path.name}: it is damaged or not a valid {path.suffix[1:].upper()} file "
+                        f"({type(exc).__name__}: {exc})".splitlines()[0]) from None
     return asset_from_parts(flatten_parts(scene), frame=frame, path=path,
                             gltf=path.suffix.lower() in (".glb", ".gltf"))
 
@@ -235,22 +246,44 @@ def vertex_colors_for_gltf(srgb: np.ndarray) -> np.ndarray:
     return np.round(rgba * 255).astype(np.uint8)
 
 
-def write_scene(meshes: dict[str, trimesh.Trimesh], out: str | Path) -> None:
-    """Write named meshes to ``out`` atomically (a temp file renamed on success: no partial output)."""
-    out = Path(out)
-    if out.suffix.lower() not in (".glb", ".obj", ".ply"):
-        raise MeshError(f"unsupported output format {out.suffix!r}; use .glb, .obj or .ply")
+def scene_of(meshes: dict[str, trimesh.Trimesh]) -> trimesh.Scene:
+    """A scene of named meshes (empty ones left out), refusing a result with no triangles."""
     scene = trimesh.Scene()
     for name, mesh in meshes.items():
         if len(mesh.faces):
             scene.add_geometry(mesh, geom_name=name, node_name=name)
     if not scene.geometry:
         raise MeshError("the result holds no triangles; nothing written")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.partial{out.suffix}")
+    return scene
+
+
+def write_scene(meshes: dict[str, trimesh.Trimesh], out: str | Path) -> list[Path]:
+    """Write named meshes to ``out`` (.glb, .obj + ``<stem>.mtl`` + ``<stem>_*.png``, or .ply); returns
+    the files written. Each file is written atomically (a temp file renamed on success), and only after
+    the coordinates are checked to fit the format (no NaN, no Infinity, nothing float32 cannot hold).
+    Commands write into a :class:`~preditor3d.safeio.StagedOutput`, which also keeps them off existing
+    files."""
+    from .meshfiles import MeshFileError, check_representable, export_files
+
+    out = Path(out)
+    if out.suffix.lower() not in (".glb", ".obj", ".ply"):
+        raise MeshError(f"unsupported output format {out.suffix!r}; use .glb, .obj or .ply")
+    scene = scene_of(meshes)
     try:
-        scene.export(str(tmp), file_type=out.suffix.lower()[1:])
-        tmp.replace(out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+        for name, mesh in scene.geometry.items():
+            check_representable(mesh.vertices, out.suffix, what=f"the result's part {name!r}")
+        files = export_files(scene, out)
+    except MeshFileError as exc:
+        raise MeshError(str(exc)) from None
+    out.parent.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name, data in files.items():
+        target = out.parent / name
+        tmp = target.with_name(f".{target.name}.partial")
+        try:
+            tmp.write_bytes(data)
+            tmp.replace(target)
+        finally:
+            tmp.unlink(missing_ok=True)
+        written.append(target)
+    return written

@@ -1,88 +1,138 @@
-"""The ``preditor3d`` command: a thin shell over the pipeline. Every error is one line and exit code 2;
-outputs are written atomically, and input files are only ever read."""
+"""The ``preditor3d`` command: a thin shell over the pipeline.
+
+Its promises (README, "Bad input"): every failure is one line ``preditor3d: error: …`` with exit code 2
+and no traceback; Ctrl-C or SIGTERM at any moment exits 130 (143) with one line and leaves nothing
+behind; every option is checked — values, sizes against maxima and available memory, weights on disk,
+prompts — before any heavy work; outputs are staged and moved into place whole
+(:mod:`preditor3d.safeio`), never over an existing file without ``--force`` and never over an input.
+An unexpected internal error prints one line that points to ``--debug``, which shows the traceback.
+"""
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
-import time
-from pathlib import Path
+from .safeio import install_signal_handlers
+
+install_signal_handlers()  # first: Ctrl-C during the imports below must not be lost
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 EXIT_USAGE = 2
+EXIT_INTERNAL = 1
+MESH_SUFFIXES_OUT = (".glb", ".obj", ".ply")
 
 
 class CliError(Exception):
     """A user-facing error: printed as one line."""
 
 
-def _int_at_least(minimum: int):
-    """An argparse type: a whole number ≥ ``minimum``."""
+class OneLineParser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line naming the option and what it accepts (no usage dump)."""
+
+    def error(self, message: str):  # noqa: D401 - argparse's API
+        message = message.replace("\n", " ")
+        if "invalid choice" in message:
+            message = message.replace("(choose from", "(allowed:")
+        self.exit(EXIT_USAGE, f"preditor3d: error: {self.prog.removeprefix('preditor3d ')}: {message}"
+                              f" (see {self.prog} --help)\n")
+
+
+# ------------------------------------------------------------------------------------------ option types
+def _int_range(lo: int, hi: int | None = None):
+    """An argparse type: a whole number in [lo, hi]."""
     def parse(text: str) -> int:
         try:
             v = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-        if v < minimum:
-            raise argparse.ArgumentTypeError(f"expected a number ≥ {minimum}, got {v}")
+        if v < lo or (hi is not None and v > hi):
+            raise argparse.ArgumentTypeError(f"expected a whole number from {lo} to {hi}, got {v}" if hi is not None
+                                             else f"expected a whole number ≥ {lo}, got {v}")
         return v
     return parse
 
 
-_positive_int = _int_at_least(1)
-_nonneg_int = _int_at_least(0)
+def _float_range(lo: float, hi: float):
+    """An argparse type: a finite number in [lo, hi] (NaN and infinities refused)."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not math.isfinite(v) or not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"expected a number from {lo:g} to {hi:g}, got {text!r}")
+        return v
+    return parse
 
 
-def _unit_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number between 0 and 1, got {text!r}") from None
-    if not 0.0 <= v <= 1.0:
-        raise argparse.ArgumentTypeError(f"expected a number between 0 and 1, got {v}")
-    return v
+def _nonempty(text: str) -> str:
+    if not text.strip():
+        raise argparse.ArgumentTypeError("expected a non-empty value")
+    return text
+
+
+_SEED_MAX = 2**32 - 1
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="preditor3d",
+    from . import limits
+
+    common = OneLineParser(add_help=False)
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="show the traceback of an unexpected error, and the mesh loaders' warnings")
+    writes = OneLineParser(add_help=False)
+    writes.add_argument("--force", action="store_true",
+                        help="replace output files that already exist (inputs are never replaced)")
+
+    p = OneLineParser(
+        prog="preditor3d", parents=[common],
         description="Precise, mask-guided editing of textured 3D meshes (PrEditor3D). Give a mesh, rough "
                     "masks on 4 views and either 4 edited views or a prompt pair; get back the mesh with "
                     "the intended part changed and everything else exactly as it was.")
-    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
+    res = _int_range(limits.MIN_RESOLUTION, limits.MAX_RESOLUTION)
+    size = _int_range(limits.MIN_SIZE, limits.MAX_SIZE)
 
-    r = sub.add_parser("render", help="render a mesh into the 4 editing views (or an orbit) as RGBA PNGs",
+    r = sub.add_parser("render", parents=[common, writes],
+                       help="render a mesh into the 4 editing views (or an orbit) as RGBA PNGs",
                        description="Render MESH into RGBA PNGs plus cameras.json. Paint your masks (and, if "
                                    "you edit in an image tool, your edits) on these views.")
     r.add_argument("mesh", help="input mesh (.glb, .gltf, .obj, .ply)")
     r.add_argument("--out", required=True, help="folder for view_*.png and cameras.json")
     r.add_argument("--rig", default="four", help="'four' for the 4 editing views (azimuth 0/90/180/270, "
                                                  "elevation 15°) or 'orbit:N' for N views around the object")
-    r.add_argument("--size", type=_positive_int, default=256, help="image width and height in pixels")
+    r.add_argument("--size", type=size, default=256, help="image width and height in pixels")
     r.add_argument("--frame-of", metavar="MESH", help="render in the unit frame and rig of this other mesh "
                    "(use the original mesh here when rendering an edited version, so the views line up)")
 
-    e = sub.add_parser("edit", help="edit a mesh: views + masks → edited mesh",
+    e = sub.add_parser("edit", parents=[common, writes], help="edit a mesh: views + masks → edited mesh",
                        description="Run the whole editing pipeline on MESH and write the edited mesh.")
     e.add_argument("mesh", help="input mesh (.glb, .gltf, .obj, .ply); it is never modified")
-    e.add_argument("--out", required=True, help="output mesh (.glb, .obj or .ply), in the input's own frame")
+    e.add_argument("--out", required=True, help="output mesh (.glb, .obj or .ply), in the input's own frame; "
+                   "an OBJ's material library and textures are named after it (OUT.mtl, OUT_*.png)")
     e.add_argument("--masks", required=True, help="folder with one grey PNG per view (view_0.png … view_3.png, "
                    "white = may change), or 'auto' to find them from the source prompt (needs --regions grounded)")
     src = e.add_argument_group("the 2D edit: your own edited views, or prompts for MVDream")
     src.add_argument("--edited-views", metavar="DIR", help="your own 4 edited views (view_0.png … view_3.png, "
                      "same size as the renders; white or transparent background). Prompts given as well are "
                      "used only to find the changing part (--regions grounded)")
-    src.add_argument("--source", help="prompt describing the input, e.g. 'a chicken riding a car'")
-    src.add_argument("--target", help="prompt describing the result, e.g. 'a cat riding a car'")
+    src.add_argument("--source", type=_nonempty, help="prompt describing the input, e.g. 'a chicken riding a car'")
+    src.add_argument("--target", type=_nonempty, help="prompt describing the result, e.g. 'a cat riding a car'")
     src.add_argument("--weights", help="folder with the MVDream weights (ashawkey/mvdream-sd2.1-diffusers)")
     src.add_argument("--base-weights", metavar="PATH", help="with the original MVDream .pt checkpoint: folder "
                      "of stabilityai/stable-diffusion-2-1-base for its VAE and text encoder")
-    src.add_argument("--seed", type=_nonneg_int, default=0, help="random seed of the diffusion edit")
-    src.add_argument("--steps", type=_positive_int, default=41, help="diffusion edit steps (paper: 41)")
-    src.add_argument("--guidance", type=float, default=10.0, help="classifier-free guidance scale (paper: 10)")
+    src.add_argument("--seed", type=_int_range(0, _SEED_MAX), default=0, help="random seed of the diffusion edit")
+    src.add_argument("--steps", type=_int_range(1, limits.MAX_STEPS), default=41,
+                     help="diffusion edit steps (paper: 41)")
+    src.add_argument("--guidance", type=_float_range(0.0, 100.0), default=10.0,
+                     help="classifier-free guidance scale (paper: 10)")
     src.add_argument("--dtype", choices=("float32", "float16", "bfloat16"), default=None,
                      help="precision of the diffusion model (default: float16 on GPU, float32 on CPU)")
-    src.add_argument("--device", default="cpu", help="torch device for learned stages: cpu or cuda")
+    src.add_argument("--device", default="cpu", help="torch device for learned stages: cpu, cuda, cuda:N or mps")
     e.add_argument("--regions", default="change", help="how the changed region is found in 2D: 'change' "
                    "(what differs inside your masks), 'grounded' (Grounding DINO + SAM 2 on the prompt's "
                    "changing words) or a folder of region masks named like the views")
@@ -90,58 +140,64 @@ def build_parser() -> argparse.ArgumentParser:
                    "(IDEA-Research/grounding-dino-tiny), for --regions grounded")
     e.add_argument("--weights-sam", metavar="PATH", help="folder with SAM 2 weights in transformers format "
                    "(facebook/sam2.1-hiera-tiny), for --regions grounded")
-    e.add_argument("--auto-mask-dilation", type=int, default=8, metavar="PX",
+    e.add_argument("--auto-mask-dilation", type=_int_range(-64, 64), default=8, metavar="PX",
                    help="with --masks auto: grow (or, if negative, shrink) the found masks by this many pixels")
     e.add_argument("--merge", default="average", choices=("average", "copy", "none"),
                    help="average: the paper's merge with a blended seam; copy: copy-paste the edited part; "
                         "none: use the reconstruction of the edited views alone")
-    e.add_argument("--resolution", type=_positive_int, default=None,
+    e.add_argument("--resolution", type=res, default=None,
                    help="voxels per side of the editing grid: 64 (fast), 128 (default) or 256 (finest)")
-    e.add_argument("--dilation", type=_nonneg_int, default=2, help="width in voxels of the blended seam (d)")
-    e.add_argument("--theta", type=_unit_float, default=0.5, help="weight of the original in the seam (θ)")
+    e.add_argument("--dilation", type=_int_range(0, 32), default=2, help="width in voxels of the blended seam (d)")
+    e.add_argument("--theta", type=_float_range(0.0, 1.0), default=0.5,
+                   help="weight of the original in the seam (θ, 0 to 1)")
     e.add_argument("--no-keep-original", action="store_true", help="decode the whole object from the grid "
                    "instead of keeping your original triangles where nothing changed")
     e.add_argument("--json", action="store_true", help="print a JSON summary with per-stage seconds")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
 
-    d = sub.add_parser("demo", help="run offline on a bundled mesh and ground-truth edit",
+    d = sub.add_parser("demo", parents=[common, writes], help="run offline on a bundled mesh and ground-truth edit",
                        description="Edit a bundled real mesh with a bundled ground-truth edit; writes the "
                                    "edited GLB, before/after pictures and an HTML page.")
     d.add_argument("--out", default="preditor3d-demo", help="output folder")
-    d.add_argument("--resolution", type=_positive_int, default=None, help="grid resolution (default 128)")
+    d.add_argument("--resolution", type=res, default=None, help="grid resolution (default 128)")
 
-    v = sub.add_parser("eval", help="score one edit: CLIP direction metrics, Chamfer, masked PSNR/SSIM",
+    v = sub.add_parser("eval", parents=[common], help="score one edit: CLIP direction metrics, Chamfer, masked PSNR/SSIM",
                        description="Score EDITED against ORIGINAL on a 70-view orbit (in ORIGINAL's frame).")
     v.add_argument("original", help="the input mesh")
     v.add_argument("edited", help="the edited mesh")
-    v.add_argument("--source", required=True, help="prompt of the input, e.g. 'a chicken riding a car'")
-    v.add_argument("--target", required=True, help="prompt of the edit, e.g. 'a cat riding a car'")
+    v.add_argument("--source", required=True, type=_nonempty, help="prompt of the input, e.g. 'a chicken riding a car'")
+    v.add_argument("--target", required=True, type=_nonempty, help="prompt of the edit, e.g. 'a cat riding a car'")
     v.add_argument("--edit-word", help="the edited word or phrase F_TW (default: from the prompt pair)")
     v.add_argument("--generic", help="the generic text F_TG, e.g. 'object riding a car' (default: derived)")
     v.add_argument("--truth", metavar="MESH", help="a ground-truth edited mesh to score against as well")
     v.add_argument("--region", metavar="MESH", help="the true edit region as a closed mesh (in the input's "
                    "frame): adds unedited-region and edited-region scores")
-    v.add_argument("--views", type=_positive_int, default=70, help="views on the 360° orbit (paper: 70)")
+    v.add_argument("--views", type=_int_range(1, limits.MAX_VIEWS), default=70,
+                   help="views on the 360° orbit (paper: 70)")
     v.add_argument("--clip-weights", metavar="PATH", help="folder with openai/clip-vit-base-patch32")
     v.add_argument("--no-clip", action="store_true", help="skip the CLIP metrics (no weights needed)")
-    v.add_argument("--device", default="cpu", help="torch device for CLIP: cpu or cuda")
+    v.add_argument("--device", default="cpu", help="torch device for CLIP: cpu, cuda, cuda:N or mps")
     v.add_argument("--json", action="store_true", help="print all scores as JSON")
 
-    b = sub.add_parser("bench", help="ground-truth benchmark: ablation, runtime and mask IoU tables",
+    b = sub.add_parser("bench", parents=[common, writes],
+                       help="ground-truth benchmark: ablation, runtime and mask IoU tables",
                        description="Make ground-truth edits of the shipped meshes (and of MESH_DIR's), run "
                                    "the pipeline with every merge mode and region backend, and write "
                                    "bench.md, bench.json, plots and index.html.")
     b.add_argument("--out", default="preditor3d-bench", help="output folder")
-    b.add_argument("--meshes", metavar="DIR", help="also make cases from every mesh in this folder")
-    b.add_argument("--resolution", type=_positive_int, nargs="+", default=[128], help="grid resolution(s)")
+    b.add_argument("--meshes", metavar="DIR", help="also make cases from every mesh in this folder (a mesh "
+                   "that cannot be used is skipped with a note in the report)")
+    b.add_argument("--resolution", type=res, nargs="+", default=[128], help="grid resolution(s)")
     b.add_argument("--merge", nargs="+", default=["none", "copy", "average"], choices=("none", "copy", "average"),
                    help="merge modes to compare")
-    b.add_argument("--regions", nargs="+", default=["change", "given"],
+    b.add_argument("--regions", nargs="+", default=["change", "given"], choices=("change", "given", "grounded"),
                    help="region backends: change, given (the true 2D regions: an oracle), grounded")
     b.add_argument("--clip-weights", metavar="PATH", help="CLIP weights for the direction metrics")
-    b.add_argument("--quick", action="store_true", help="a small subset of cases (for a smoke run)")
+    b.add_argument("--quick", action="store_true", help="a small subset of cases (for a smoke run; your "
+                   "--meshes are all kept)")
 
-    c = sub.add_parser("make-case", help="make a ground-truth edit case from a mesh with named parts",
+    c = sub.add_parser("make-case", parents=[common, writes],
+                       help="make a ground-truth edit case from a mesh with named parts",
                        description="Write a case folder: original and edited meshes, the true region, "
                                    "views of both, rough user masks and case.json.")
     c.add_argument("mesh", help="input mesh with named parts (or any mesh, for 'add')")
@@ -149,82 +205,178 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what the ground-truth edit does to a part")
     c.add_argument("--part", help="name of the part to edit (default: chosen by name)")
     c.add_argument("--out", required=True, help="case folder to write")
-    c.add_argument("--seed", type=_nonneg_int, default=0, help="random seed for masks and disturbances")
+    c.add_argument("--seed", type=_int_range(0, _SEED_MAX), default=0, help="random seed for masks and disturbances")
     return p
 
 
+# ------------------------------------------------------------------------------------------ shared checks
+def _need_file(path: str | None, what: str) -> Path | None:
+    if path is None:
+        return None
+    p = Path(path)
+    if p.is_dir():
+        raise CliError(f"{what} {p} is a folder, not a file")
+    if not p.is_file():
+        raise CliError(f"{what} not found: {p}")
+    return p
+
+
+def _need_dir(path: str | None, what: str) -> Path | None:
+    if path is None:
+        return None
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise CliError(f"{what} {p} is a file, not a folder")
+    if not p.is_dir():
+        raise CliError(f"{what} not found: {p}")
+    return p
+
+
+def _mesh_inputs(path: Path | None) -> list[Path]:
+    """A mesh file and the files it reads (an OBJ's MTL and textures, a glTF's buffers and images)."""
+    from .meshfiles import companions
+
+    return [] if path is None else [path, *companions(path)]
+
+
+def _check_prompts(source: str | None, target: str | None) -> None:
+    def norm(s: str) -> str:
+        return " ".join(s.casefold().split()).rstrip(".")
+    if source and target and norm(source) == norm(target):
+        raise CliError("--source and --target are the same prompt: there is nothing to edit")
+
+
+def _check_device(device: str) -> str:
+    from .devices import check_device
+
+    try:
+        return check_device(device)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _progress(args) -> bool:
+    return not (getattr(args, "quiet", False) or getattr(args, "json", False))
+
+
+# ------------------------------------------------------------------------------------------ commands
 def _cmd_render(args) -> int:
-    from .asset import load_asset
+    from . import limits
     from .cameras import rig_from_spec
+    from .safeio import iter_files, staged_folder
+
+    mesh = _need_file(args.mesh, "mesh file")
+    frame_of = _need_file(args.frame_of, "--frame-of mesh")
+    n_views = 4
+    if args.rig != "four":
+        try:
+            n_views = len(rig_from_spec(args.rig, 0.5, limits.MIN_SIZE))
+        except ValueError as exc:
+            raise CliError(f"--rig: {exc}") from None
+    limits.check_render(n_views, args.size)
+    out = Path(args.out)
+    names = [f"view_{k}.png" if args.rig == "four" else f"view_{k:03d}.png" for k in range(n_views)]
+    stage = staged_folder(out, force=args.force, names=names + ["cameras.json"],
+                          inputs=[*_mesh_inputs(mesh), *_mesh_inputs(frame_of)])
+
+    from .asset import load_asset
     from .render import render
     from .viewsio import write_views
 
     frame = radius = None
-    if args.frame_of:
-        ref = load_asset(args.frame_of)
+    if frame_of:
+        ref = load_asset(frame_of)
         frame, radius = ref.frame, ref.radius
-    asset = load_asset(args.mesh, frame=frame)
+    asset = load_asset(mesh, frame=frame)
     rig = rig_from_spec(args.rig, radius if radius is not None else asset.radius, args.size)
     views = render(asset, rig)
-    write_views(views, args.out, asset.frame)
-    print(f"wrote {len(rig)} views to {args.out}")
+    with stage:
+        write_views(views, stage.dir, asset.frame)
+    print(f"wrote {len(rig)} views to {out}")
     return 0
 
 
-def _edit_inputs(args):
-    """Load and check every input before any work starts."""
-    from .asset import load_asset
-    from .pipeline import render_views
-    from .viewsio import read_masks, read_views
+def _preflight_edit(args) -> None:
+    """Everything about ``edit`` that can be checked without loading the mesh or a model (< 1 s)."""
+    from . import limits
 
-    asset = load_asset(args.mesh)
-    t = time.perf_counter()
-    views = render_views(asset)
-    render_seconds = time.perf_counter() - t
-    if not args.edited_views and not (args.source and args.target):
-        raise CliError("give the edit: --edited-views DIR (your own edited images) or --source and --target prompts")
     if args.masks == "auto":
         if args.regions != "grounded":
             raise CliError("--masks auto finds masks from the source prompt and needs --regions grounded")
-        masks = None
-    else:
-        masks = read_masks(args.masks, views.rig)
-    edited = read_views(args.edited_views, rig=views.rig) if args.edited_views else None
-    if edited is not None and edited.alpha.shape != views.alpha.shape:
-        raise CliError(f"edited views are {edited.alpha.shape[1]}×{edited.alpha.shape[2]}, "
-                       f"the renders are {views.size[0]}×{views.size[1]}")
-    return asset, views, masks, edited, render_seconds
+        if not args.source or not args.target:
+            raise CliError("--masks auto needs --source and --target prompts (the changing words are grounded)")
+    if not args.edited_views and not (args.source and args.target):
+        raise CliError("give the edit: --edited-views DIR (your own edited images) or --source and --target prompts")
+    if bool(args.source) != bool(args.target):
+        raise CliError("give both --source and --target (or neither, with --edited-views)")
+    _check_prompts(args.source, args.target)
+    args.device = _check_device(args.device)
+    limits.check_resolution(args.resolution or _default_resolution())
+    needs_mvdream = not args.edited_views
+    if needs_mvdream or args.regions == "grounded":
+        _preflight_weights(mvdream=needs_mvdream, grounded=args.regions == "grounded", args=args)
+
+
+def _default_resolution() -> int:
+    from .pipeline import DEFAULT_RESOLUTION
+
+    return DEFAULT_RESOLUTION
+
+
+def _preflight_weights(mvdream: bool, grounded: bool, args) -> None:
+    """Find (and check the layout of) the learned stages' weights before any heavy work; no torch."""
+    if mvdream:
+        from .edit2d.mvdream.preflight import preflight as mvdream_preflight
+
+        mvdream_preflight(args.weights, args.base_weights)
+    if grounded:
+        from .segment.grounded_preflight import preflight as grounded_preflight
+
+        grounded_preflight(args.weights_dino, args.weights_sam)
 
 
 def _cmd_edit(args) -> int:
+    out = Path(args.out)
+    if out.suffix.lower() not in MESH_SUFFIXES_OUT:
+        raise CliError(f"--out must end in .glb, .obj or .ply, got {out.name!r}")
+    mesh = _need_file(args.mesh, "mesh file")
+    masks_dir = None if args.masks == "auto" else _need_dir(args.masks, "masks folder")
+    edited_dir = _need_dir(args.edited_views, "edited views folder")
+    regions_dir = None if args.regions in ("change", "grounded") else _need_dir(args.regions, "--regions folder")
+    from .safeio import iter_files, staged_file
+
+    inputs = [*_mesh_inputs(mesh)]
+    for folder in (masks_dir, edited_dir, regions_dir):
+        if folder is not None:
+            inputs += list(iter_files(folder))
+    stage = staged_file(out, force=args.force, inputs=inputs)
+    _preflight_edit(args)
+
     import numpy as np
 
+    from .asset import load_asset, write_scene
     from .edit2d import EDITORS, ProvidedEditor
     from .merge import MergeConfig
-    from .pipeline import DEFAULT_RESOLUTION, EditConfig, run_edit
+    from .pipeline import EditConfig, render_views, run_edit
     from .segment import DETECTORS, GivenRegions
-    from .viewsio import read_masks
-    from .asset import write_scene
+    from .viewsio import read_masks, read_views
 
-    out = Path(args.out)
-    if out.suffix.lower() not in (".glb", ".obj", ".ply"):
-        raise CliError(f"--out must end in .glb, .obj or .ply, got {out.name!r}")
-    if Path(args.mesh).resolve() == out.resolve():
-        raise CliError("--out must not be the input mesh: the input is never overwritten")
-    asset, views, masks, edited, render_seconds = _edit_inputs(args)
-    if args.regions in ("change",):
+    asset = load_asset(mesh)
+    t = time.perf_counter()
+    views = render_views(asset)
+    render_seconds = time.perf_counter() - t
+    masks = None if masks_dir is None else read_masks(masks_dir, views.rig)
+    edited = None if edited_dir is None else read_views(edited_dir, rig=views.rig, frame=asset.frame)
+    if args.regions == "change":
         detector = DETECTORS.create("change")
     elif args.regions == "grounded":
         detector = DETECTORS.create("grounded", device=args.device, weights_dino=args.weights_dino,
                                     weights_sam=args.weights_sam)
     else:
-        region_masks = read_masks(args.regions, views.rig)
-        detector = GivenRegions(region_masks)
+        detector = GivenRegions(read_masks(regions_dir, views.rig))
     if masks is None:  # --masks auto: ground the concept that goes away on the original views
         from .segment.concepts import changing_concepts
 
-        if not args.source or not args.target:
-            raise CliError("--masks auto needs --source and --target prompts (the changing words are grounded)")
         concept = changing_concepts(args.source, args.target).source_concept
         masks = detector.auto_masks(views, concept, args.auto_mask_dilation)
         if not np.asarray(masks).any():
@@ -235,14 +387,16 @@ def _cmd_edit(args) -> int:
         editor = EDITORS.create("mvdream", weights=args.weights, device=args.device, seed=args.seed,
                                 steps=args.steps, guidance=args.guidance, dtype=args.dtype,
                                 base_weights=args.base_weights)
-    config = EditConfig(resolution=args.resolution or DEFAULT_RESOLUTION,
+    config = EditConfig(resolution=args.resolution or _default_resolution(),
                         merge=MergeConfig(mode=args.merge, dilation=args.dilation, theta=args.theta),
-                        keep_original=not args.no_keep_original, progress=not (args.quiet or args.json))
+                        keep_original=not args.no_keep_original, progress=_progress(args))
     result = run_edit(asset, np.asarray(masks), editor, detector, config=config, source=args.source or "",
                       target=args.target or "", original_views=views)
-    write_scene(result.meshes, out)
+    with stage:
+        written = write_scene(result.meshes, stage.dir / out.name)
     summary = {
         "output": str(out),
+        "files": [str(out.parent / p.name) for p in written],
         "merge": args.merge,
         "resolution": config.resolution,
         "voxel_size_unit_frame": result.field_i.spec.voxel_size,
@@ -252,65 +406,101 @@ def _cmd_edit(args) -> int:
         "seconds_total": round(sum(result.timings.values()) + render_seconds, 3),
     }
     if args.json:
-        print(json.dumps(summary, indent=1))
+        print(json.dumps(summary, indent=1, allow_nan=False))
     else:
         print(f"wrote {out} ({sum(summary['faces'].values())} faces) in {summary['seconds_total']:.1f} s")
     return 0
 
 
 def _cmd_demo(args) -> int:
-    from .demo import run_demo
+    from . import limits
+    from .demo import DEMO_FILES, run_demo
+    from .safeio import staged_folder
 
-    page = run_demo(Path(args.out), resolution=args.resolution)
-    print(f"demo written: open {page}")
+    limits.check_resolution(args.resolution or _default_resolution())
+    out = Path(args.out)
+    stage = staged_folder(out, force=args.force, names=DEMO_FILES)
+    with stage:
+        run_demo(stage.dir, resolution=args.resolution)
+    print(f"demo written: open {out / 'index.html'}")
     return 0
 
 
 def _cmd_eval(args) -> int:
-    from .evaluate import score_pair
-    from .evaluate.report import format_report
+    from . import limits
 
-    for p in (args.original, args.edited, args.truth, args.region):
-        if p and not Path(p).is_file():
-            raise CliError(f"file not found: {p}")
+    original = _need_file(args.original, "file")
+    edited = _need_file(args.edited, "file")
+    truth = _need_file(args.truth, "file")
+    region_path = _need_file(args.region, "file")
+    _check_prompts(args.source, args.target)
+    args.device = _check_device(args.device)
+    limits.check_render(args.views, 256, copies=2)
+    if not args.no_clip:
+        from .evaluate.clip_preflight import preflight as clip_preflight
+
+        clip_preflight(args.clip_weights)
     clip = None
     if not args.no_clip:
         from .evaluate.clip import ClipScorer
 
         clip = ClipScorer.from_options(args.clip_weights, device=args.device)
     region = None
-    if args.region:
+    if region_path:
         import trimesh
 
         from .asset import load_asset
 
-        frame = load_asset(args.original).frame
-        mesh = trimesh.load(args.region, force="mesh", process=False)
-        region = trimesh.Trimesh(frame.to_unit(mesh.vertices), mesh.faces, process=False)
-    from .evaluate import EvalConfig
+        frame = load_asset(original).frame
+        region_asset = load_asset(region_path, frame=frame)
+        region = trimesh.Trimesh(region_asset.vertices, region_asset.faces, process=False)
+    from .evaluate import EvalConfig, score_pair
+    from .evaluate.report import format_report
 
-    scores = score_pair(args.original, args.edited, args.source, args.target, clip, region=region,
-                        ground_truth_mesh_path=args.truth, edit_word=args.edit_word, generic=args.generic,
+    scores = score_pair(original, edited, args.source, args.target, clip, region=region,
+                        ground_truth_mesh_path=truth, edit_word=args.edit_word, generic=args.generic,
                         config=EvalConfig(views=args.views))
     print(json.dumps(scores, indent=1, default=float) if args.json else format_report(scores))
     return 0
 
 
 def _cmd_bench(args) -> int:
-    from .evaluate.bench import bench_command
+    from . import limits
+    from .evaluate.bench import BENCH_FILES, bench_command
+    from .safeio import iter_files, staged_folder
 
-    paths = bench_command(Path(args.out), meshes_dir=args.meshes, resolutions=args.resolution,
-                          merges=args.merge, regions=args.regions, clip_weights=args.clip_weights,
-                          quick=args.quick)
-    print(f"bench written: {paths['markdown']} and {paths['html']}")
+    for a in args.resolution:
+        limits.check_resolution(a)
+    meshes = _need_dir(args.meshes, "--meshes folder")
+    if args.clip_weights is not None:
+        from .evaluate.clip_preflight import preflight as clip_preflight
+
+        clip_preflight(args.clip_weights)  # asked for explicitly: a bad path is an error, not a note
+    out = Path(args.out)
+    stage = staged_folder(out, force=args.force, names=BENCH_FILES,
+                          inputs=list(iter_files(meshes)) if meshes else [])
+    with stage:
+        paths = bench_command(stage.dir, meshes_dir=meshes, resolutions=args.resolution, merges=args.merge,
+                              regions=args.regions, clip_weights=args.clip_weights, quick=args.quick)
+    print(f"bench written: {out / paths['markdown'].name} and {out / paths['html'].name}")
     return 0
 
 
 def _cmd_make_case(args) -> int:
+    from .gtedit import BUNDLED, LAYOUT
+    from .safeio import staged_folder
+
+    mesh = args.mesh if args.mesh in BUNDLED else _need_file(args.mesh, "mesh file")
+    out = Path(args.out)
+    files = [v for v in LAYOUT.values() if "." in Path(v).name]
+    stage = staged_folder(out, force=args.force, names=files,
+                          inputs=_mesh_inputs(mesh) if isinstance(mesh, Path) else [])
     from .gtedit import make_case
 
-    info = make_case(args.mesh, args.kind, args.out, part=args.part, seed=args.seed)
-    print(f"wrote case to {args.out}: {info}")
+    with stage:
+        info = make_case(mesh, args.kind, stage.dir, part=args.part, seed=args.seed)
+    print(f"wrote case to {out}: {info.kind} of {info.part or 'a new object'} in {info.mesh} "
+          f"(“{info.source_prompt}” → “{info.target_prompt}”)")
     return 0
 
 
@@ -318,25 +508,101 @@ COMMANDS = {"render": _cmd_render, "edit": _cmd_edit, "demo": _cmd_demo, "eval":
             "make-case": _cmd_make_case}
 
 
+# ------------------------------------------------------------------------------------------ entry point
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _os_error_line(exc: OSError) -> str:
+    import errno
+
+    what = exc.strerror or _first_line(exc)
+    where = f" {exc.filename}" if exc.filename else ""
+    if exc.errno == errno.ENOSPC:
+        return f"the disk is full (writing{where}); free some space and run again — nothing was written"
+    if exc.errno in (errno.EACCES, errno.EPERM):
+        return f"permission denied:{where or ' a file'}"
+    if exc.errno == errno.EROFS:
+        return f"read-only file system:{where}"
+    return f"{what}:{where}" if where else what
+
+
+def _quiet_loaders(debug: bool) -> None:
+    """The mesh loaders' warnings (trimesh's log, Python warnings) stay hidden unless --debug."""
+    import logging
+    import warnings
+
+    if debug:
+        logging.basicConfig(level=logging.WARNING, format="%(name)s: %(levelname)s: %(message)s")
+        return
+    logging.getLogger("trimesh").setLevel(logging.CRITICAL + 1)
+    logging.getLogger("PIL").setLevel(logging.ERROR)
+    warnings.filterwarnings("ignore")
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not args.command:
-        parser.print_help()
+    """Run the command line; returns the exit code (0, 2 for bad input, 130/143 when interrupted)."""
+    from .safeio import OutputError, interrupted_by
+
+    debug = "--debug" in (sys.argv[1:] if argv is None else argv)
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if not args.command:
+            parser.print_help()
+            return EXIT_USAGE
+        _quiet_loaders(debug)
+        from .asset import MeshError
+        from .limits import LimitError
+        from .safeio import check_interrupted
+        from .viewsio import ViewsError
+        from .weights import MissingWeightsError
+
+        code = COMMANDS[args.command](args)
+        check_interrupted()
+        return code
+    except KeyboardInterrupt:
+        signum = interrupted_by()
+        import signal
+
+        name = "terminated" if signum == signal.SIGTERM else "interrupted"
+        print(f"preditor3d: {name}; nothing was written", file=sys.stderr)
+        return 143 if signum == signal.SIGTERM else 130
+    except SystemExit:
+        raise
+    except BaseException as exc:  # noqa: BLE001 - the one place every error becomes one line
+        if debug:
+            import traceback
+
+            traceback.print_exc()
+        user_errors = _user_error_types()
+        if isinstance(exc, user_errors):
+            line = _first_line(exc)
+        elif isinstance(exc, OSError):
+            line = _os_error_line(exc)
+        elif isinstance(exc, MemoryError):
+            line = "out of memory; try a smaller --resolution or --size, or close other programs"
+        elif isinstance(exc, ImportError):
+            line = f"{_first_line(exc)}. Learned backends need: pip install 'preditor3d[diffusion]'"
+        else:
+            print(f"preditor3d: internal error: {type(exc).__name__}: {_first_line(exc)} (rerun with --debug "
+                  "for the traceback, and please report it)", file=sys.stderr)
+            return EXIT_INTERNAL
+        print(f"preditor3d: error: {line}", file=sys.stderr)
         return EXIT_USAGE
+
+
+def _user_error_types() -> tuple[type[BaseException], ...]:
     from .asset import MeshError
+    from .limits import LimitError
+    from .meshfiles import MeshFileError
+    from .safeio import OutputError
     from .viewsio import ViewsError
     from .weights import MissingWeightsError
 
-    try:
-        return COMMANDS[args.command](args)
-    except (CliError, MeshError, ViewsError, MissingWeightsError, ValueError, FileNotFoundError) as exc:
-        print(f"preditor3d: error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}", file=sys.stderr)
-        return EXIT_USAGE
-    except ImportError as exc:
-        print(f"preditor3d: error: {exc}. Learned backends need: pip install 'preditor3d[diffusion]'",
-              file=sys.stderr)
-        return EXIT_USAGE
+    return (CliError, MeshError, MeshFileError, ViewsError, MissingWeightsError, LimitError, OutputError,
+            ValueError)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -22,6 +22,9 @@ from .viewsio import to_uint8
 
 DEMO_MESH = "character"
 DEMO_KIND = "replace"
+#: What the demo writes into its folder (besides the case folder ``case/``).
+DEMO_FILES = ("edited.glb", "before.png", "masks.png", "edited_views.png", "after.png", "summary.json",
+              "index.html")
 
 
 def strip(views_rgb: np.ndarray, overlay: np.ndarray | None = None) -> np.ndarray:
@@ -39,7 +42,7 @@ def run_demo(out: Path, resolution: int | None = None, mesh: str = DEMO_MESH, ki
     from .gtedit import bundled_mesh, load_case, make_case
 
     t0 = time.perf_counter()
-    out.mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)  # commands pass a staging folder (preditor3d.safeio)
     case_dir = out / "case"
     make_case(bundled_mesh(mesh), kind, case_dir, seed=seed)
     case = load_case(case_dir)

@@ -23,6 +23,7 @@ from .lift import lift, lift_geometry_change
 from .merge import MergeConfig, merge, written
 from .reconstruct import CarveReconstructor, Reconstructor
 from .render import render
+from .safeio import check_interrupted
 from .segment import ChangeDetector, RegionDetector
 from .segment.change import check_masks
 from .types import Field, GridSpec, Mask3D, Regions2D, Views
@@ -70,6 +71,7 @@ class _Clock:
 
     @contextmanager
     def __call__(self, name: str):
+        check_interrupted()  # a Ctrl-C that something swallowed still stops the run between stages
         self.bar.set_description(name)
         t = time.perf_counter()
         yield
@@ -89,7 +91,8 @@ def run_edit(asset: Asset, user_masks: np.ndarray, editor: Editor, detector: Reg
     detector = detector or ChangeDetector()
     reconstructor = reconstructor or CarveReconstructor()
     steps = ("render", "edit 2D", "regions 2D", "field", "reconstruct", "lift", "merge", "extract")
-    with tqdm(total=len(steps), disable=not config.progress, leave=False, unit="stage") as bar:
+    # disable=None: no bar where stderr is not a terminal (logs, pipes), so errors stay one line there
+    with tqdm(total=len(steps), disable=None if config.progress else True, leave=False, unit="stage") as bar:
         clock = _Clock(bar)
         # 1. Render the original into the 4 views (MVDream's rig)
         with clock("render"):

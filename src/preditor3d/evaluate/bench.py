@@ -20,6 +20,7 @@ The paper's ablation table reports Chamfer to the input for none / copy / averag
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
@@ -215,34 +216,74 @@ def run_bench(cases: Iterable, resolutions: Iterable[int] = (128,), merges: Iter
     return out
 
 
-def bench_command(out: Path, meshes_dir: str | None = None, resolutions: Iterable[int] = (128,),
+#: What ``bench`` writes into its folder (besides ``cases/`` and ``outputs/``).
+BENCH_FILES = ("bench.md", "bench.json", "index.html", "ablation.png")
+#: Bundled meshes of ``--quick``.
+QUICK_MESHES = 2
+
+
+def usable_meshes(folder: Path) -> tuple[list[Path], list[str]]:
+    """The meshes of a user's folder that load, and a note for each that does not (with its reason)."""
+    from ..asset import SUPPORTED_SUFFIXES, MeshError
+
+    found = sorted(p for p in Path(folder).iterdir() if p.is_file() and p.suffix.lower() in SUPPORTED_SUFFIXES)
+    if not found:
+        raise ValueError(f"no meshes ({', '.join(SUPPORTED_SUFFIXES)}) in {folder}")
+    ok, notes = [], []
+    for p in found:
+        try:
+            load_asset(p)
+            ok.append(p)
+        except MeshError as exc:
+            notes.append(f"mesh {p.name} skipped: {str(exc).splitlines()[0]}")
+    return ok, notes
+
+
+def bench_command(out: Path, meshes_dir: str | Path | None = None, resolutions: Iterable[int] = (128,),
                   merges: Iterable[str] = MODES, regions: Iterable[str] = ("change", "given"),
                   clip_weights: str | None = None, quick: bool = False) -> dict[str, Path]:
     """``preditor3d bench``: make the cases, run and score them, add CLIP metrics where weights exist,
-    write the report. Region backends whose weights are missing are skipped with a note."""
-    from ..asset import SUPPORTED_SUFFIXES
+    write the report. Every option is checked before the first case is made; a user mesh that cannot be
+    used, and a region backend whose weights are missing, are skipped with a note in the report.
+    ``quick``: the first bundled meshes and every one of the user's, a third of the case kinds."""
     from ..gtedit import DEFAULT_MESHES, load_case, make_cases
+    from ..segment import DETECTORS
     from ..weights import MissingWeightsError
 
+    merges, regions, resolutions = list(merges), list(regions), list(resolutions)
     for m in merges:
         if m not in MODES:
             raise ValueError(f"merge mode must be one of {', '.join(MODES)}, got {m!r}")
-    meshes: list = list(DEFAULT_MESHES)
+    known = ("given",) + DETECTORS.names
+    for r in regions:
+        if r not in known:
+            raise ValueError(f"region backend must be one of {', '.join(dict.fromkeys(known))}, got {r!r}")
+    for a in resolutions:
+        if not isinstance(a, int) or a < 16:
+            raise ValueError(f"resolution must be a whole number ≥ 16, got {a!r}")
+    notes: list[str] = []
+    bundled: list = list(DEFAULT_MESHES[:QUICK_MESHES] if quick else DEFAULT_MESHES)
+    user: list[Path] = []
     if meshes_dir:
         folder = Path(meshes_dir)
         if not folder.is_dir():
             raise ValueError(f"meshes folder not found: {folder}")
-        found = sorted(p for p in folder.iterdir() if p.suffix.lower() in SUPPORTED_SUFFIXES)
-        if not found:
-            raise ValueError(f"no meshes ({', '.join(SUPPORTED_SUFFIXES)}) in {folder}")
-        meshes += found
-    if quick:
-        meshes = meshes[:2]
-    infos = make_cases(out / "cases", meshes=meshes)
-    if quick:
-        infos = infos[::3]
+        user, skipped = usable_meshes(folder)
+        notes += skipped
+    infos = make_cases(out / "cases", meshes=bundled)
+    for j, mesh in enumerate(user):  # seeds as if all meshes were one list (make_cases: seed + 100·m + i)
+        try:
+            infos += make_cases(out / "cases", meshes=[mesh], seed=100 * (len(bundled) + j))
+        except ValueError as exc:
+            notes.append(f"mesh {mesh.name} skipped: {str(exc).splitlines()[0]}")
+            for d in (out / "cases").glob(f"{mesh.stem}-*"):
+                if d.is_dir() and all(i.dir != d for i in infos):
+                    shutil.rmtree(d)
+    if quick:  # a third of the bundled cases, all of the user's
+        names = {p.stem for p in user}
+        infos = [i for k, i in enumerate(infos) if k % 3 == 0 or i.dir.name.rsplit("-", 1)[0] in names]
     cases = [load_case(i.dir) for i in infos]
-    notes, usable, detectors = [], [], {}
+    usable, detectors = [], {}
     for r in regions:
         try:
             detector = make_detector(cases[0], r)
