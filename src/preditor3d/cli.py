@@ -10,7 +10,7 @@ An unexpected internal error prints one line that points to ``--debug``, which s
 
 from __future__ import annotations
 
-from .safeio import install_signal_handlers
+from ._signals import install_signal_handlers
 
 install_signal_handlers()  # first: Ctrl-C during the imports below must not be lost
 
@@ -543,7 +543,7 @@ def _quiet_loaders(debug: bool) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit code (0, 2 for bad input, 130/143 when interrupted)."""
-    from .safeio import OutputError, interrupted_by
+    from ._signals import interrupted_by
 
     debug = "--debug" in (sys.argv[1:] if argv is None else argv)
     try:

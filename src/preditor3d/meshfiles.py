@@ -210,8 +210,11 @@ def export_files(scene, out: Path) -> dict[str, bytes]:
         return {out.name: trimesh.exchange.ply.export_ply(scene.to_mesh())}
     if suffix != ".obj":
         raise MeshFileError(f"unsupported output format {suffix!r}; use .glb, .obj or .ply")
-    text, extra = trimesh.exchange.obj.export_obj(scene, return_texture=True, write_texture=False,
-                                                  mtl_name=f"{stem}.mtl", header=None)
+    flat = trimesh.Scene()
+    for name, mesh in scene.geometry.items():
+        flat.add_geometry(as_textured(mesh, name) if _vertex_coloured(mesh) else mesh, geom_name=name, node_name=name)
+    text, extra = trimesh.exchange.obj.export_obj(flat, return_texture=True, write_texture=False,
+                                                  mtl_name=f"{stem}.mtl", header=None, include_color=False)
     files: dict[str, bytes] = {out.name: text.encode("utf-8")}
     renamed = {k: f"{stem}_{k}" for k in extra if k != f"{stem}.mtl"}
     for k, data in extra.items():
@@ -219,7 +222,51 @@ def export_files(scene, out: Path) -> dict[str, bytes]:
             mtl = data.decode("utf-8")
             for old, new in sorted(renamed.items(), key=lambda kv: -len(kv[0])):
                 mtl = re.sub(rf"(?m)(\s){re.escape(old)}\s*$", lambda m: f"{m.group(1)}{new}", mtl)
+            mtl = _white_under_maps(mtl)
             files[k] = mtl.encode("utf-8")
         else:
             files[renamed[k]] = data
     return files
+
+
+def _vertex_coloured(mesh) -> bool:
+    import trimesh
+
+    return isinstance(mesh.visual, trimesh.visual.ColorVisuals) and mesh.visual.kind in ("vertex", "face")
+
+
+def as_textured(mesh, name: str = "patch"):
+    """A vertex- or face-coloured mesh as a textured one that OBJ can carry (OBJ has no standard vertex
+    colours, and trimesh's "v x y z r g b" lines would turn the whole file's texture off on reading):
+    every face gets its own texel holding its mean colour, its corners that texel's centre."""
+    import trimesh
+    from PIL import Image
+
+    faces = np.asarray(mesh.faces)
+    colours = np.asarray(mesh.visual.face_colors, dtype=np.float32)[:, :3]
+    if mesh.visual.kind == "vertex":
+        colours = np.asarray(mesh.visual.vertex_colors, dtype=np.float32)[faces, :3].mean(axis=1)
+    n = len(faces)
+    w = max(1, int(np.ceil(np.sqrt(n))))
+    h = max(1, int(np.ceil(n / w)))
+    image = np.zeros((h * w, 3), dtype=np.uint8)
+    image[:n] = np.round(colours).astype(np.uint8)
+    k = np.arange(n)
+    uv_face = np.stack([(k % w + 0.5) / w, 1.0 - (k // w + 0.5) / h], axis=1)  # OpenGL v points up
+    vertices = np.asarray(mesh.vertices)[faces.reshape(-1)]
+    material = trimesh.visual.material.SimpleMaterial(image=Image.fromarray(image.reshape(h, w, 3), "RGB"),
+                                                      diffuse=[255, 255, 255, 255], name=f"{name}_colours")
+    visual = trimesh.visual.TextureVisuals(uv=np.repeat(uv_face, 3, axis=0), material=material)
+    return trimesh.Trimesh(vertices, np.arange(3 * n).reshape(n, 3), visual=visual, process=False)
+
+
+def _white_under_maps(mtl: str) -> str:
+    """A material with a diffuse map gets diffuse colour 1: the map is the colour (as preditor3d reads
+    it), instead of trimesh's default 0.4 that most viewers multiply in."""
+    blocks = re.split(r"(?m)^(?=newmtl\s)", mtl)
+    out = []
+    for b in blocks:
+        if re.search(r"(?m)^\s*map_Kd\s", b):
+            b = re.sub(r"(?m)^(\s*)(Kd|Ka)\s+.*$", lambda m: f"{m.group(1)}{m.group(2)} 1.00000000 1.00000000 1.00000000", b)
+        out.append(b)
+    return "".join(out)

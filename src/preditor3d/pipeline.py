@@ -23,7 +23,7 @@ from .lift import lift, lift_geometry_change
 from .merge import MergeConfig, merge, written
 from .reconstruct import CarveReconstructor, Reconstructor
 from .render import render
-from .safeio import check_interrupted
+from ._signals import check_interrupted
 from .segment import ChangeDetector, RegionDetector
 from .segment.change import check_masks
 from .types import Field, GridSpec, Mask3D, Regions2D, Views

@@ -8,9 +8,8 @@ never. An error, Ctrl-C or SIGTERM before that removes the staging folder, so no
 the moves themselves run with those signals held back. A staging folder left by a killed process
 (SIGKILL, power cut) is removed by the next run that writes beside it.
 
-Ctrl-C is never swallowed: the handler records it before raising ``KeyboardInterrupt``, so code that
-catches the exception (trimesh's optional imports catch everything) cannot hide it —
-:func:`check_interrupted` runs between stages and before every commit.
+Ctrl-C is never swallowed (:mod:`preditor3d._signals`): :func:`check_interrupted` runs between stages
+and before every commit.
 """
 
 from __future__ import annotations
@@ -22,37 +21,15 @@ import secrets
 from pathlib import Path
 from typing import Iterable, Iterator
 
+from ._signals import SIGNALS as _SIGNALS
+from ._signals import check_interrupted, install_signal_handlers, interrupted_by  # noqa: F401 - re-exported
+
 STAGE_PREFIX = ".preditor3d-"
 STAGE_SUFFIX = ".partial"
-_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-_received: list[int] = []
 
 
 class OutputError(ValueError):
     """An output that cannot be written where asked, with a one-line reason."""
-
-
-# ---------------------------------------------------------------------------------------------- signals
-def _on_signal(signum, frame) -> None:  # noqa: ARG001 - signal handler signature
-    _received.append(signum)
-    raise KeyboardInterrupt
-
-
-def install_signal_handlers() -> None:
-    """Ctrl-C and SIGTERM raise ``KeyboardInterrupt`` and are remembered even if something swallows it."""
-    for s in _SIGNALS:
-        signal.signal(s, _on_signal)
-
-
-def interrupted_by() -> int | None:
-    """The first signal received in this process, or None."""
-    return _received[0] if _received else None
-
-
-def check_interrupted() -> None:
-    """Raise ``KeyboardInterrupt`` if a signal arrived earlier, even if its exception was swallowed."""
-    if _received:
-        raise KeyboardInterrupt
 
 
 # ---------------------------------------------------------------------------------------------- helpers
@@ -135,7 +112,7 @@ class StagedOutput:
     def check_folder(self) -> None:
         """The destination folder can exist or be made, and be written to."""
         if self.dest.exists() and not self.dest.is_dir():
-            raise OutputError(f"{self.option} {_describe(self.dest)} is a file, not a folder")
+            raise OutputError(f"cannot write under {_describe(self.dest)} ({self.option}): it is a file, not a folder")
         anc = _nearest_existing(self.dest)
         if not anc.is_dir():
             raise OutputError(f"cannot write under {_describe(anc)}: it is a file, not a folder")
@@ -151,7 +128,8 @@ class StagedOutput:
         try:
             (home / name).mkdir()
         except OSError as exc:
-            raise OutputError(f"cannot write to {_describe(home)}: {exc.strerror or exc}") from None
+            raise OutputError(f"cannot create files in {_describe(home)} ({self.option}): "
+                              f"{exc.strerror or exc}") from None
         self.dir = home / name
         return self
 

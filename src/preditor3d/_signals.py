@@ -1,0 +1,36 @@
+"""Ctrl-C and SIGTERM, remembered: the one thing the command installs before importing anything else.
+
+The handler records the signal before raising ``KeyboardInterrupt``, so code that catches the exception
+(trimesh's optional imports catch everything) cannot hide it; :func:`check_interrupted` raises it again
+between stages and before every commit. Only ``signal`` is imported here, so the window at start-up in
+which Python's default handler still runs is as short as it can be.
+"""
+
+from __future__ import annotations
+
+import signal
+
+SIGNALS = (signal.SIGINT, signal.SIGTERM)
+_received: list[int] = []
+
+
+def _on_signal(signum, frame) -> None:  # noqa: ARG001 - signal handler signature
+    _received.append(signum)
+    raise KeyboardInterrupt
+
+
+def install_signal_handlers() -> None:
+    """Ctrl-C and SIGTERM raise ``KeyboardInterrupt`` and are remembered even if something swallows it."""
+    for s in SIGNALS:
+        signal.signal(s, _on_signal)
+
+
+def interrupted_by() -> int | None:
+    """The first signal received in this process, or None."""
+    return _received[0] if _received else None
+
+
+def check_interrupted() -> None:
+    """Raise ``KeyboardInterrupt`` if a signal arrived earlier, even if its exception was swallowed."""
+    if _received:
+        raise KeyboardInterrupt
