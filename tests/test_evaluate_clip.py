@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -13,7 +16,7 @@ import trimesh
 from preditor3d.evaluate import EvalConfig, region_pixels, score_pair, surface_points
 from preditor3d.evaluate import clip as C
 from preditor3d.evaluate.report import flatten, format_report, mean_rows
-from preditor3d.weights import MissingWeightsError
+from preditor3d.weights import DamagedWeightsError, MissingWeightsError
 
 E = np.eye(4)
 e1, e2, e3, e4 = E
@@ -340,3 +343,111 @@ def test_surface_points_unproject_to_the_mesh(tmp_path):
     np.testing.assert_allclose(pts.reshape(-1, 3)[hit.reshape(-1)], ref[hit.reshape(-1)], atol=1e-5)
     right = region_pixels(views, lambda p: p[:, 0] > 0)
     assert right.any() and not right[~hit].any()
+
+
+# ---------------------------------------------------------------- preflight: a damaged copy is one line naming the file
+REPO = "openai/clip-vit-base-patch32"
+
+
+@pytest.fixture(scope="module")
+def clip_folder(tiny, tmp_path_factory):
+    model, tok, _ = tiny
+    folder = tmp_path_factory.mktemp("clip_weights") / "clip"
+    model.save_pretrained(str(folder))
+    tok.save_pretrained(str(folder))
+    return folder
+
+
+def test_preflight_of_a_good_folder_imports_no_learned_library(clip_folder):
+    assert C.preflight(clip_folder) == clip_folder
+    code = ("import sys; from preditor3d.evaluate.clip import preflight; preflight(sys.argv[1]); "
+            "print(sorted(m for m in ('torch', 'transformers', 'safetensors') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code, str(clip_folder)], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+def _edit_config(**changes):
+    def damage(folder):
+        data = json.loads((folder / "config.json").read_text())
+        data.update(changes)
+        (folder / "config.json").write_text(json.dumps(data))
+    return damage
+
+
+def _truncate(folder):
+    data = (folder / "model.safetensors").read_bytes()
+    (folder / "model.safetensors").write_bytes(data[:-7])
+
+
+CLIP_DAMAGE = {
+    "missing config": (lambda f: (f / "config.json").unlink(), "", "lacks config.json"),
+    "invalid JSON config": (lambda f: (f / "config.json").write_text("{'a': 1}"), "config.json",
+                            "is not valid JSON .line 1: Expecting property name"),
+    "config is a list": (lambda f: (f / "config.json").write_text("[]"), "config.json", "is a JSON list"),
+    "config of another model": (_edit_config(model_type="sam2_video"), "config.json",
+                                "describes a 'sam2_video' model, not CLIP"),
+    "no tokenizer vocabulary": (lambda f: (f / "tokenizer.json").unlink(), "vocab.json", "is missing"),
+    "empty tokenizer.json": (lambda f: (f / "tokenizer.json").write_text(""), "tokenizer.json", "is not valid JSON"),
+    "invalid tokenizer_config.json": (lambda f: (f / "tokenizer_config.json").write_text("{"),
+                                      "tokenizer_config.json", "is not valid JSON"),
+    "truncated weights": (_truncate, "model.safetensors", "is truncated: its header declares"),
+    "garbage header": (lambda f: (f / "model.safetensors").write_bytes(b"PK\x03\x04" + bytes(100)),
+                       "model.safetensors", "has no readable safetensors header"),
+    "missing weights": (lambda f: (f / "model.safetensors").unlink(), "",
+                        "lacks model.safetensors .or pytorch_model.bin."),
+}
+
+
+@pytest.mark.parametrize("damage", sorted(CLIP_DAMAGE))
+def test_preflight_refuses_a_damaged_folder_in_one_line_naming_the_file(clip_folder, tmp_path, damage):
+    how, rel, needle = CLIP_DAMAGE[damage]
+    folder = shutil.copytree(clip_folder, tmp_path / "clip")
+    how(folder)
+    with pytest.raises(DamagedWeightsError, match=needle) as err:
+        C.preflight(folder)
+    msg = str(err.value)
+    assert "\n" not in msg and str(folder / rel).rstrip("/") in msg and f"huggingface-cli download {REPO}" in msg
+    with pytest.raises(DamagedWeightsError):
+        C.ClipScorer.from_options(weights=folder)
+
+
+def test_the_pickled_bin_is_accepted_when_its_archive_is_intact(clip_folder, tmp_path):
+    import torch
+
+    folder = shutil.copytree(clip_folder, tmp_path / "clip")
+    from safetensors.torch import load_file
+
+    torch.save(load_file(str(folder / "model.safetensors")), folder / "pytorch_model.bin")
+    (folder / "model.safetensors").unlink()
+    assert C.preflight(folder) == folder
+    data = (folder / "pytorch_model.bin").read_bytes()
+    (folder / "pytorch_model.bin").write_bytes(data[: len(data) // 2])
+    with pytest.raises(DamagedWeightsError, match="pytorch_model.bin is not a readable torch checkpoint"):
+        C.preflight(folder)
+
+
+def test_loading_refuses_missing_tensors_and_bad_config_values(clip_folder, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    folder = shutil.copytree(clip_folder, tmp_path / "clip")
+    state = load_file(str(folder / "model.safetensors"))
+    del state["text_projection.weight"]
+    save_file(state, str(folder / "model.safetensors"), metadata={"format": "pt"})
+    with pytest.raises(DamagedWeightsError, match=r"model.safetensors does not hold CLIP's tensors: 1 missing "
+                                                  r"\(e.g. \['text_projection.weight'\]\)"):
+        C.ClipScorer.from_options(weights=folder)
+    shutil.copy(clip_folder / "model.safetensors", folder / "model.safetensors")
+    _edit_config(projection_dim="eight")(folder)
+    with pytest.raises(DamagedWeightsError, match=r"config.json could not be loaded as CLIP's config") as err:
+        C.ClipScorer.from_options(weights=folder)
+    assert "\n" not in str(err.value)
+
+
+def test_the_device_is_checked_before_loading(clip_folder, monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ValueError, match="^--device cuda: no CUDA GPU is visible"):
+        C.ClipScorer.from_options(weights=clip_folder, device="cuda")
+    with pytest.raises(ValueError, match="must be one of cpu, cuda, cuda:N, mps"):
+        C.ClipScorer.from_options(weights=clip_folder, device="gpu")

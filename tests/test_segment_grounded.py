@@ -7,6 +7,9 @@ which SAM 2 call), the user-mask restriction and the pre/post-processing, never 
 """
 
 import json
+import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -16,9 +19,10 @@ transformers = pytest.importorskip("transformers")
 
 from preditor3d.cameras import four_view_rig  # noqa: E402
 from preditor3d.segment.grounded import (DINO_WEIGHTS, SAM_WEIGHTS, Detections, GroundedConfig,  # noqa: E402
-                                         GroundedDetector, box_mask_overlap, dilate_masks, threshold_kwargs)
+                                         GroundedDetector, box_mask_overlap, dilate_masks, preflight,
+                                         threshold_kwargs)
 from preditor3d.types import Views  # noqa: E402
-from preditor3d.weights import MissingWeightsError  # noqa: E402
+from preditor3d.weights import DamagedWeightsError, MissingWeightsError  # noqa: E402
 
 SIZE = 48     # view resolution
 MODEL = 64    # the tiny models' input resolution
@@ -346,3 +350,123 @@ def test_explicit_concepts_override_the_prompts(parts, views, monkeypatch):
     monkeypatch.setattr(det, "ground", lambda rgb, concept: seen.append(concept) or ground(rgb, concept))
     r = det.detect(views, views, np.ones((4, SIZE, SIZE), bool))
     assert seen == ["chicken."] and r.original.any() and not r.edited.any()
+
+
+# ---------------------------------------------------------------------------------------------- preflight
+def test_preflight_of_good_checkpoints_imports_no_learned_library(checkpoints):
+    assert preflight(checkpoints / "dino", checkpoints / "sam") == {"dino": checkpoints / "dino",
+                                                                    "sam": checkpoints / "sam"}
+    code = ("import sys; from preditor3d.segment.grounded import preflight; preflight(sys.argv[1], sys.argv[2]); "
+            "print(sorted(m for m in ('torch', 'transformers', 'safetensors') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code, str(checkpoints / "dino"), str(checkpoints / "sam")],
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+def _write(rel, text):
+    return lambda root: (root / rel).write_text(text)
+
+
+def _unlink(rel):
+    return lambda root: (root / rel).unlink()
+
+
+def _edit_json(rel, **changes):
+    def damage(root):
+        data = json.loads((root / rel).read_text())
+        data.update(changes)
+        (root / rel).write_text(json.dumps(data))
+    return damage
+
+
+def _truncate(rel):
+    def damage(root):
+        data = (root / rel).read_bytes()
+        (root / rel).write_bytes(data[: len(data) - 1000])
+    return damage
+
+
+def _swap_configs(root):
+    dino, sam = (root / "dino" / "config.json").read_text(), (root / "sam" / "config.json").read_text()
+    (root / "dino" / "config.json").write_text(sam)
+    (root / "sam" / "config.json").write_text(dino)
+
+
+#: damage → (how, the file named, what the message says, the repository to download)
+DAMAGE = {
+    "missing dino config": (_unlink("dino/config.json"), "dino", "lacks config.json", DINO_WEIGHTS.repo_id),
+    "invalid JSON dino config": (_write("dino/config.json", '{"a": 1,}'), "dino/config.json",
+                                 "is not valid JSON .line 1", DINO_WEIGHTS.repo_id),
+    "sam config is a list": (_write("sam/config.json", "[]"), "sam/config.json", "is a JSON list",
+                             SAM_WEIGHTS.repo_id),
+    "swapped folders": (_swap_configs, "dino/config.json", "describes a 'sam2_video' model, not Grounding DINO",
+                        DINO_WEIGHTS.repo_id),
+    "dino tokenizer without vocabulary": (_unlink("dino/tokenizer.json"), "dino/vocab.txt",
+                                          "is missing .the tokenizer needs tokenizer.json or vocab.txt",
+                                          DINO_WEIGHTS.repo_id),
+    "empty dino tokenizer.json": (_write("dino/tokenizer.json", ""), "dino/tokenizer.json", "is not valid JSON",
+                                  DINO_WEIGHTS.repo_id),
+    "invalid dino tokenizer_config.json": (_write("dino/tokenizer_config.json", "{"), "dino/tokenizer_config.json",
+                                           "is not valid JSON", DINO_WEIGHTS.repo_id),
+    "tokenizer larger than the text model": (
+        lambda root: _edit_json("dino/config.json", text_config={
+            **json.loads((root / "dino" / "config.json").read_text())["text_config"], "vocab_size": 5})(root),
+        "dino", "tokenizer of 22 tokens but the text model has only 5", DINO_WEIGHTS.repo_id),
+    "no image processor config": (_unlink("dino/processor_config.json"), "dino/preprocessor_config.json",
+                                  "is missing .nor is processor_config.json", DINO_WEIGHTS.repo_id),
+    "truncated sam weights": (_truncate("sam/model.safetensors"), "sam/model.safetensors", "is truncated",
+                              SAM_WEIGHTS.repo_id),
+    "garbage dino header": (lambda root: (root / "dino" / "model.safetensors").write_bytes(b"\xff" * 64),
+                            "dino/model.safetensors", "has no readable safetensors header", DINO_WEIGHTS.repo_id),
+    "missing sam weights": (_unlink("sam/model.safetensors"), "sam", "lacks model.safetensors", SAM_WEIGHTS.repo_id),
+    "sam normalisation not numbers": (_edit_json("sam/preprocessor_config.json", image_mean="grey"),
+                                      "sam/preprocessor_config.json", "has no usable image_mean/image_std",
+                                      SAM_WEIGHTS.repo_id),
+}
+
+
+@pytest.mark.parametrize("damage", sorted(DAMAGE))
+def test_preflight_refuses_damaged_checkpoints_in_one_line_naming_the_file(checkpoints, tmp_path, damage):
+    how, rel, needle, repo = DAMAGE[damage]
+    root = shutil.copytree(checkpoints, tmp_path / "weights")
+    how(root)
+    with pytest.raises(DamagedWeightsError, match=needle) as err:
+        preflight(root / "dino", root / "sam")
+    msg = str(err.value)
+    assert "\n" not in msg and str(root / rel) in msg and f"huggingface-cli download {repo}" in msg
+    with pytest.raises(DamagedWeightsError):  # from_options runs it before importing any model class
+        GroundedDetector.from_options(weights_dino=str(root / "dino"), weights_sam=str(root / "sam"))
+
+
+def test_a_checkpoint_missing_a_tensor_is_refused_not_initialised_at_random(checkpoints, tmp_path, monkeypatch):
+    from safetensors.torch import load_file, save_file
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    root = shutil.copytree(checkpoints, tmp_path / "weights")
+    path = root / "sam" / "model.safetensors"
+    state = load_file(str(path))
+    name = next(k for k in sorted(state) if "mask_decoder" in k)
+    del state[name]
+    save_file(state, str(path), metadata={"format": "pt"})
+    with pytest.raises(DamagedWeightsError, match=r"sam/model.safetensors does not hold SAM 2's tensors: 1 missing") as err:
+        GroundedDetector.from_options(weights_dino=str(root / "dino"), weights_sam=str(root / "sam"))
+    assert "\n" not in str(err.value)
+
+
+def test_a_config_of_wrong_types_names_the_folder(checkpoints, tmp_path, monkeypatch):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    root = shutil.copytree(checkpoints, tmp_path / "weights")
+    _edit_json("dino/config.json", d_model="wide")(root)
+    with pytest.raises(DamagedWeightsError, match=f"{root / 'dino' / 'config.json'} could not be loaded as Grounding "
+                                                  "DINO's config .*d_model") as err:
+        GroundedDetector.from_options(weights_dino=str(root / "dino"), weights_sam=str(root / "sam"))
+    assert "\n" not in str(err.value)
+
+
+def test_the_device_is_checked_first(checkpoints, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ValueError, match="^--device cuda: no CUDA GPU is visible"):
+        GroundedDetector.from_options(weights_dino=str(checkpoints / "dino"), weights_sam=str(checkpoints / "sam"),
+                                      device="cuda")
+    with pytest.raises(ValueError, match="must be one of cpu, cuda, cuda:N, mps"):
+        GroundedDetector.from_options(device="gpu")

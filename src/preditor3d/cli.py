@@ -326,11 +326,11 @@ def _default_resolution() -> int:
 def _preflight_weights(mvdream: bool, grounded: bool, args) -> None:
     """Find (and check the layout of) the learned stages' weights before any heavy work; no torch."""
     if mvdream:
-        from .edit2d.mvdream.preflight import preflight as mvdream_preflight
+        from .edit2d.mvdream.loading import preflight as mvdream_preflight
 
         mvdream_preflight(args.weights, args.base_weights)
     if grounded:
-        from .segment.grounded_preflight import preflight as grounded_preflight
+        from .segment.grounded import preflight as grounded_preflight
 
         grounded_preflight(args.weights_dino, args.weights_sam)
 
@@ -437,7 +437,7 @@ def _cmd_eval(args) -> int:
     args.device = _check_device(args.device)
     limits.check_render(args.views, 256, copies=2)
     if not args.no_clip:
-        from .evaluate.clip_preflight import preflight as clip_preflight
+        from .evaluate.clip import preflight as clip_preflight
 
         clip_preflight(args.clip_weights)
     clip = None
@@ -473,7 +473,7 @@ def _cmd_bench(args) -> int:
         limits.check_resolution(a)
     meshes = _need_dir(args.meshes, "--meshes folder")
     if args.clip_weights is not None:
-        from .evaluate.clip_preflight import preflight as clip_preflight
+        from .evaluate.clip import preflight as clip_preflight
 
         clip_preflight(args.clip_weights)  # asked for explicitly: a bad path is an error, not a note
     out = Path(args.out)

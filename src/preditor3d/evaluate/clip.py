@@ -13,7 +13,8 @@ Symbols (the paper's, with N rendered views on a 360° orbit, N = 70 in the pape
                   i.e. uses the cosine *similarity*, as we do)
 
 :func:`directional_metrics` is pure numpy; :class:`ClipScorer` wraps OpenAI's ViT-B/32 through
-transformers (``openai/clip-vit-base-patch32``), imported lazily, from a local folder or the HF cache.
+transformers (``openai/clip-vit-base-patch32``), imported lazily, from a local folder or the HF cache;
+:func:`preflight` checks that folder on disk without torch or transformers.
 """
 
 from __future__ import annotations
@@ -27,7 +28,8 @@ from typing import Any, Sequence
 import numpy as np
 from PIL import Image
 
-from ..weights import ENV_VAR, MissingWeightsError, WeightsSpec, hf_cache_dir, resolve
+from ..devices import require_device
+from ..weights import ENV_VAR, Checkpoint, DamagedWeightsError, MissingWeightsError, WeightsSpec, first_existing, hf_cache_dir, resolve
 
 #: OpenAI CLIP's preprocessing (``clip.load(...)[1]``): resize the shortest side to 224 with bicubic
 #: filtering, centre-crop 224×224, scale to [0,1], normalise with these per-channel statistics.
@@ -49,6 +51,8 @@ CLIP_SPEC = WeightsSpec(
     layout=("config.json", "model.safetensors", "tokenizer_config.json"),
     option="--clip-weights",
 )
+#: The weight files transformers reads, preferred first.
+CLIP_WEIGHT_FILES = ("model.safetensors", "pytorch_model.bin")
 _CLIP_SPEC_BIN = replace(CLIP_SPEC, layout=("config.json", "pytorch_model.bin", "tokenizer_config.json"))
 _CLIP_SPEC_MSG = replace(CLIP_SPEC, layout=("config.json", "model.safetensors (or pytorch_model.bin)",
                                             "tokenizer_config.json with tokenizer.json or vocab.json + merges.txt"))
@@ -239,11 +243,22 @@ def clip_preprocess(rgb: np.ndarray, size: int = 224) -> np.ndarray:
 def resolve_clip_weights(weights: str | os.PathLike | None = None) -> Path:
     """The folder with ViT-B/32's config, weights and tokenizer files, or one MissingWeightsError that
     names the repository, the layout (safetensors or the .bin pickle) and every place looked in."""
+    damaged = False
     for spec in (CLIP_SPEC, _CLIP_SPEC_BIN):
         try:
             return resolve(spec, weights)
+        except DamagedWeightsError:  # an explicit folder holding part of either layout
+            damaged = True
         except MissingWeightsError:
             pass
+    if damaged and weights is not None:
+        folder = Path(weights).expanduser()
+        lacking = [rel for rel in ("config.json", "tokenizer_config.json") if not (folder / rel).exists()]
+        if not any((folder / name).exists() for name in CLIP_WEIGHT_FILES):
+            lacking.append("model.safetensors (or pytorch_model.bin)")
+        raise DamagedWeightsError(f"incomplete weights folder for {CLIP_SPEC.repo_id}: {folder} lacks "
+                                  f"{', '.join(lacking)}; get a good copy with `huggingface-cli download "
+                                  f"{CLIP_SPEC.repo_id}` and pass it with {CLIP_SPEC.option} PATH")
     # The same places weights.resolve looked in, for the one message.
     names = (CLIP_SPEC.repo_id.replace("/", "--"), CLIP_SPEC.repo_id)
     if weights is not None:
@@ -253,6 +268,24 @@ def resolve_clip_weights(weights: str | os.PathLike | None = None) -> Path:
         tried = [str(Path(root).expanduser() / n) for n in names] if root else []
         tried.append(str(hf_cache_dir() / f"models--{names[0]}" / "snapshots"))
     raise MissingWeightsError(_CLIP_SPEC_MSG.message(tried))
+
+
+def preflight(weights: str | os.PathLike | None = None) -> Path:
+    """The ViT-B/32 folder (as :func:`resolve_clip_weights`) after the checks that need no torch
+    (milliseconds): ``config.json`` is a JSON object of model type ``clip``; ``model.safetensors`` (or
+    ``pytorch_model.bin``) has a readable header and exactly the data it declares (a ``.bin``: an intact
+    archive); the tokenizer (``tokenizer.json``, or ``vocab.json`` + ``merges.txt``; ``tokenizer_config.json``
+    and the other JSON files) parses, holds a vocabulary and merges, and no more tokens than the text
+    model embeds. Raises :class:`MissingWeightsError` (absent) or
+    :class:`~preditor3d.weights.DamagedWeightsError` (damaged), one line naming the file."""
+    folder = resolve_clip_weights(weights)
+    ck = Checkpoint(folder, CLIP_SPEC.repo_id)
+    cfg = ck.json_object("config.json", model_types=("clip",), what="CLIP") or {}
+    ck.weight_file("", CLIP_WEIGHT_FILES)
+    text = cfg.get("text_config")
+    vocab = text.get("vocab_size") if isinstance(text, dict) else None
+    ck.tokenizer("", "bpe", vocab_size=vocab if isinstance(vocab, int) else None)
+    return folder
 
 
 def _check_tokenizer(text_config: Any, tokenizer: Any) -> None:
@@ -286,9 +319,9 @@ class ClipScorer:
     def __init__(self, model: Any, tokenizer: Any, device: str = "cpu", batch_size: int = 16) -> None:
         if batch_size < 1:
             raise ValueError(f"batch_size must be at least 1, got {batch_size}")
-        self.model = model.eval().to(device)
+        self.device = require_device(device)
+        self.model = model.eval().to(self.device)
         self.tokenizer = tokenizer
-        self.device = device
         self.batch_size = int(batch_size)
         self.image_size = int(model.config.vision_config.image_size)
         self.max_length = int(model.config.text_config.max_position_embeddings)
@@ -297,13 +330,25 @@ class ClipScorer:
     @classmethod
     def from_options(cls, weights: str | os.PathLike | None = None, device: str = "cpu") -> "ClipScorer":
         """Load ViT-B/32 from ``weights`` (a folder), ``$PREDITOR3D_WEIGHTS`` or the HF cache; never
-        downloads. Raises :class:`MissingWeightsError` naming the repository and layout when absent."""
-        folder = resolve_clip_weights(weights)
+        downloads. Raises :class:`MissingWeightsError` naming the repository and layout when absent,
+        :class:`~preditor3d.weights.DamagedWeightsError` naming the file when it is damaged or its tensors
+        do not fit the model."""
+        require_device(device)
+        folder = preflight(weights)
         from transformers import CLIPModel, CLIPTokenizer  # lazy: the metrics extra
 
-        model = CLIPModel.from_pretrained(str(folder), local_files_only=True)
-        tokenizer = CLIPTokenizer.from_pretrained(str(folder), local_files_only=True)
-        return cls(model, tokenizer, device=device)
+        ck = Checkpoint(folder, CLIP_SPEC.repo_id)
+        ck.load_config("", "CLIP")
+        model = ck.load_pretrained(CLIPModel, "", "CLIP", weights=first_existing(folder, CLIP_WEIGHT_FILES),
+                                   local_files_only=True, ignore_mismatched_sizes=True)
+        with ck.loading("", "a CLIPTokenizer"):
+            tokenizer = CLIPTokenizer.from_pretrained(str(folder), local_files_only=True)
+        try:
+            return cls(model, tokenizer, device=device)
+        except ValueError as exc:  # model and tokenizer disagree (_check_tokenizer)
+            if "tokenizer" not in str(exc):
+                raise
+            raise ck.damaged(folder, f"holds a tokenizer the model cannot use ({exc})") from None
 
     def image_embeddings(self, rgb: np.ndarray) -> np.ndarray:
         """(N,H,W,3) images in [0,1] → (N,D) float64 unit-norm image embeddings (F_I)."""

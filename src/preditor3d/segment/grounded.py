@@ -16,25 +16,29 @@ the supplementary, SAM 2 is constrained by each frame's own boxes separately.
 
 Without user masks, :meth:`GroundedDetector.auto_masks` grounds a concept on the whole views and dilates
 (or erodes) the result — the granularity trade-off of the supplementary (§6.3).
+
+:func:`preflight` checks both checkpoints on disk without torch or transformers (this module imports them
+only where a model runs), so a missing or damaged file is one line before any model is built.
 """
 
 from __future__ import annotations
 
 import inspect
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
-import torch
-import torch.nn.functional as F
 from scipy import ndimage
 
+from ..devices import require_device
 from ..types import Regions2D, Views
-from ..weights import MissingWeightsError, WeightsSpec, resolve
+from ..weights import Checkpoint, DamagedWeightsError, MissingWeightsError, WeightsSpec, resolve
 from .concepts import ConceptChange, changing_concepts, grounding_text
+
+if TYPE_CHECKING:  # hints only: importing this module must not import torch
+    import torch
 
 DINO_WEIGHTS = WeightsSpec(
     repo_id="IDEA-Research/grounding-dino-tiny", licence="Apache-2.0",
@@ -46,6 +50,48 @@ SAM_WEIGHTS = WeightsSpec(
 #: SAM 2's normalisation when the checkpoint carries no ``preprocessor_config.json`` (ImageNet's).
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+#: Where each checkpoint's image-processor settings may be (transformers ≥ 5 writes processor_config.json).
+PROCESSOR_CONFIGS = ("preprocessor_config.json", "processor_config.json")
+
+
+def preflight(weights_dino: str | Path | None = None, weights_sam: str | Path | None = None) -> dict[str, Path]:
+    """Everything about both checkpoints that can be checked without torch (milliseconds), before loading.
+
+    Resolves both folders (``{"dino": folder, "sam": folder}``; both are looked up first, so a missing pair
+    is one error), then checks: ``config.json`` is a JSON object of the right model type
+    (``grounding-dino``; ``sam2_video`` or ``sam2``), ``model.safetensors`` has a readable header and
+    exactly the data it declares, Grounding DINO's tokenizer (``tokenizer.json`` or ``vocab.txt``) holds a
+    vocabulary no larger than its text model's and its image-processor config is there, SAM 2's
+    image-processor config (optional) parses and holds 3 means and 3 standard deviations. Raises
+    :class:`MissingWeightsError` (absent) or :class:`DamagedWeightsError` (damaged), one line."""
+    paths: dict[str, Path] = {}
+    errors: list[MissingWeightsError] = []
+    for key, spec, explicit in (("dino", DINO_WEIGHTS, weights_dino), ("sam", SAM_WEIGHTS, weights_sam)):
+        try:
+            paths[key] = resolve(spec, explicit)
+        except MissingWeightsError as err:
+            errors.append(err)
+    if errors:
+        kind = DamagedWeightsError if any(isinstance(e, DamagedWeightsError) for e in errors) else MissingWeightsError
+        raise kind(" | ".join(str(e) for e in errors))
+    dino = Checkpoint(paths["dino"], DINO_WEIGHTS.repo_id)
+    cfg = dino.json_object("config.json", model_types=("grounding-dino",), what="Grounding DINO") or {}
+    dino.weight_file("", ("model.safetensors",))
+    text = cfg.get("text_config")
+    vocab = text.get("vocab_size") if isinstance(text, dict) else None
+    dino.tokenizer("", "wordpiece", vocab_size=vocab if isinstance(vocab, int) else None)
+    found = [dino.json_object(name, required=False) for name in PROCESSOR_CONFIGS]
+    if all(f is None for f in found):
+        raise dino.damaged(paths["dino"] / PROCESSOR_CONFIGS[0], f"is missing (nor is {PROCESSOR_CONFIGS[1]} there: "
+                           "the image processor's settings)")
+    sam = Checkpoint(paths["sam"], SAM_WEIGHTS.repo_id)
+    sam.json_object("config.json", model_types=("sam2_video", "sam2"), what="SAM 2")
+    sam.weight_file("", ("model.safetensors",))
+    for name in PROCESSOR_CONFIGS:
+        data = sam.json_object(name, required=False)
+        if data is not None:
+            _normalisation_from(data, sam, paths["sam"] / name)
+    return paths
 
 
 @dataclass(frozen=True)
@@ -176,9 +222,11 @@ class GroundedDetector:
 
     def __init__(self, dino: Any, processor: Any, sam: Any, config: GroundedConfig | None = None,
                  sam_mean: tuple[float, float, float] = IMAGENET_MEAN,
-                 sam_std: tuple[float, float, float] = IMAGENET_STD, device: str | torch.device = "cpu") -> None:
+                 sam_std: tuple[float, float, float] = IMAGENET_STD, device: "str | torch.device" = "cpu") -> None:
+        import torch
+
         self.config = config or GroundedConfig()
-        self.device = torch.device(device)
+        self.device = require_device(device)
         self.dino = dino.to(self.device).eval()
         self.processor = processor
         self.sam = sam.to(self.device).eval()
@@ -209,15 +257,8 @@ class GroundedDetector:
                                 target_concept=target_concept)
         if dtype not in ("float32", "float16", "bfloat16"):
             raise ValueError(f"dtype must be 'float32', 'float16' or 'bfloat16', got {dtype!r}")
-        paths: dict[str, Path] = {}
-        errors: list[str] = []
-        for key, spec, explicit in (("dino", DINO_WEIGHTS, weights_dino), ("sam", SAM_WEIGHTS, weights_sam)):
-            try:
-                paths[key] = resolve(spec, explicit)
-            except MissingWeightsError as err:
-                errors.append(str(err))
-        if errors:
-            raise MissingWeightsError(" | ".join(errors))
+        require_device(device)
+        paths = preflight(weights_dino, weights_sam)
         try:
             from transformers import GroundingDinoForObjectDetection, GroundingDinoProcessor
         except ImportError as err:  # pragma: no cover - depends on the installed version
@@ -228,11 +269,20 @@ class GroundedDetector:
         except ImportError as err:  # pragma: no cover
             raise ImportError("the grounded backend needs transformers >= 4.56 for SAM 2 "
                               "(pip install 'preditor3d[diffusion]')") from err
+        import torch
+
         torch_dtype = getattr(torch, dtype)
-        processor = GroundingDinoProcessor.from_pretrained(str(paths["dino"]), local_files_only=True)
-        dino = GroundingDinoForObjectDetection.from_pretrained(str(paths["dino"]), local_files_only=True)
+        dino_ck = Checkpoint(paths["dino"], DINO_WEIGHTS.repo_id)
+        sam_ck = Checkpoint(paths["sam"], SAM_WEIGHTS.repo_id)
+        dino_ck.load_config("", "Grounding DINO")
+        sam_ck.load_config("", "SAM 2")
+        with dino_ck.loading("", "a GroundingDinoProcessor (tokenizer and image processor)"):
+            processor = GroundingDinoProcessor.from_pretrained(str(paths["dino"]), local_files_only=True)
+        dino = dino_ck.load_pretrained(GroundingDinoForObjectDetection, "", "Grounding DINO", weights="model.safetensors",
+                                       local_files_only=True, ignore_mismatched_sizes=True)
         # facebook/sam2.1-* ship a ``sam2_video`` config; Sam2Model takes its image part unchanged.
-        sam = Sam2Model.from_pretrained(str(paths["sam"]), local_files_only=True)
+        sam = sam_ck.load_pretrained(Sam2Model, "", "SAM 2", weights="model.safetensors", local_files_only=True,
+                                     ignore_mismatched_sizes=True)
         mean, std = _sam_normalisation(paths["sam"])
         return cls(dino.to(torch_dtype), processor, sam.to(torch_dtype), config,
                    sam_mean=mean, sam_std=std, device=device)
@@ -298,9 +348,16 @@ class GroundedDetector:
         return dilate_masks(self.regions(views, text, None, "auto"), dilation)
 
     # ------------------------------------------------------------------ Grounding DINO
-    @torch.no_grad()
     def ground(self, rgb: np.ndarray, concept: str) -> list[Detections]:
         """Grounding DINO detections of ``concept`` on each image of ``rgb`` (N,H,W,3) float in [0,1]."""
+        import torch
+
+        with torch.no_grad():
+            return self._ground(rgb, concept)
+
+    def _ground(self, rgb: np.ndarray, concept: str) -> list[Detections]:
+        import torch
+
         rgb = _check_rgb(rgb)
         text = grounding_text(concept)
         if not text:
@@ -329,28 +386,40 @@ class GroundedDetector:
         return out
 
     # ------------------------------------------------------------------ SAM 2
-    def sam_pixels(self, rgb: np.ndarray) -> torch.Tensor:
+    def sam_pixels(self, rgb: np.ndarray) -> "torch.Tensor":
         """SAM 2's input (N,3,S,S): resized bilinearly (antialiased) to the model's size, normalised."""
+        import torch
+        import torch.nn.functional as F
+
         x = torch.from_numpy(np.ascontiguousarray(_check_rgb(rgb))).permute(0, 3, 1, 2).float()
         x = F.interpolate(x, size=self.sam_input_size, mode="bilinear", align_corners=False, antialias=True)
         return (x - self.sam_mean) / self.sam_std
 
-    def sam_boxes(self, boxes: np.ndarray, size: tuple[int, int]) -> torch.Tensor:
+    def sam_boxes(self, boxes: np.ndarray, size: tuple[int, int]) -> "torch.Tensor":
         """Pixel boxes (K,4) of an (H,W) view → (1,K,4) in SAM 2's prompt frame."""
+        import torch
+
         h, w = size
         s = self.sam_prompt_size
         scale = np.array([s / w, s / h, s / w, s / h], dtype=np.float32)
         return torch.from_numpy(np.asarray(boxes, np.float32).reshape(-1, 4) * scale)[None]
 
     @staticmethod
-    def upsample_masks(logits: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    def upsample_masks(logits: "torch.Tensor", size: tuple[int, int]) -> "torch.Tensor":
         """Low-resolution mask logits (K,h,w) → (K,H,W) bool: bilinear to the view size, > 0."""
+        import torch.nn.functional as F
+
         up = F.interpolate(logits[:, None].float(), size=size, mode="bilinear", align_corners=False)
         return up[:, 0] > 0.0
 
-    @torch.no_grad()
     def segment(self, rgb: np.ndarray, boxes: list[np.ndarray]) -> np.ndarray:
         """(N,H,W) bool: per view, the union of SAM 2's masks for that view's own boxes (none → empty)."""
+        import torch
+
+        with torch.no_grad():
+            return self._segment(rgb, boxes)
+
+    def _segment(self, rgb: np.ndarray, boxes: list[np.ndarray]) -> np.ndarray:
         rgb = _check_rgb(rgb)
         n, h, w, _ = rgb.shape
         if len(boxes) != n:
@@ -392,12 +461,32 @@ def _check_rgb(rgb: np.ndarray) -> np.ndarray:
 
 def _sam_normalisation(folder: Path) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """SAM 2's mean/std from the checkpoint's image-processor config, else ImageNet's."""
-    for name in ("preprocessor_config.json", "processor_config.json"):
-        p = Path(folder) / name
-        if not p.is_file():
+    ck = Checkpoint(Path(folder), SAM_WEIGHTS.repo_id)
+    for name in PROCESSOR_CONFIGS:
+        data = ck.json_object(name, required=False)
+        if data is None:
             continue
-        data = json.loads(p.read_text())
-        data = data.get("image_processor", data)
-        if "image_mean" in data and "image_std" in data:
-            return tuple(float(v) for v in data["image_mean"]), tuple(float(v) for v in data["image_std"])
+        found = _normalisation_from(data, ck, Path(folder) / name)
+        if found is not None:
+            return found
     return IMAGENET_MEAN, IMAGENET_STD
+
+
+def _normalisation_from(data: dict[str, Any], ck: Checkpoint,
+                        path: Path) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
+    """(mean, std) from an image-processor config, None when it has neither; damaged when they are not
+    three numbers each (std positive)."""
+    inner = data.get("image_processor", data)
+    inner = inner if isinstance(inner, dict) else data
+    if "image_mean" not in inner and "image_std" not in inner:
+        return None
+    try:
+        mean = tuple(float(v) for v in inner["image_mean"])
+        std = tuple(float(v) for v in inner["image_std"])
+        ok = len(mean) == 3 and len(std) == 3 and all(s > 0 for s in std)
+    except (KeyError, TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ck.damaged(path, f"has no usable image_mean/image_std (3 numbers each, std > 0): "
+                         f"{str(inner.get('image_mean'))[:40]} / {str(inner.get('image_std'))[:40]}")
+    return mean, std

@@ -33,6 +33,7 @@ import torch
 import torch.nn.functional as F
 
 from ...cameras import Rig
+from ...devices import require_device
 from ...types import Views
 from .blend import BatchLayout, FeatureBlender, latent_masks
 from .camera import rig_camera_embedding
@@ -141,12 +142,9 @@ _DTYPES = {"fp32": torch.float32, "float32": torch.float32, "fp16": torch.float1
 
 
 def resolve_device(device: str | torch.device) -> torch.device:
-    dev = torch.device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {str(device)!r} was asked for but torch sees no CUDA GPU (torch {torch.__version__})")
-    if dev.type not in ("cpu", "cuda"):
-        raise ValueError(f"device must be cpu or cuda, got {str(device)!r}")
-    return dev
+    """The torch device for ``--device`` (cpu, cuda, cuda:N, mps), checked against what torch sees
+    (:func:`preditor3d.devices.require_device`: one-line ValueError otherwise)."""
+    return require_device(device)
 
 
 def resolve_dtype(dtype: str | torch.dtype | None, device: torch.device) -> torch.dtype:
