@@ -280,16 +280,17 @@ def test_unsupported_suffix(tmp_path):
     assert "unsupported" in one_line(e) and ".fbx" in one_line(e) and ".glb" in one_line(e)
 
 
-@pytest.mark.parametrize("name, data", [("bad.glb", b"glTF\x02\x00\x00\x00" + b"\x17garbage" * 20),
-                                        ("bad.ply", b"ply\nformat binary_little_endian 1.0\nelement vertex 100\n"),
-                                        ("noise.glb", bytes(range(256)) * 8)])
-def test_corrupt_file(tmp_path, name, data):
+@pytest.mark.parametrize("name, data, why", [
+    ("bad.glb", b"glTF\x02\x00\x00\x00" + b"\x17garbage" * 20, "is truncated"),
+    ("bad.ply", b"ply\nformat binary_little_endian 1.0\nelement vertex 100\n", "cannot read"),
+    ("noise.glb", bytes(range(256)) * 8, "is not a GLB file")])
+def test_corrupt_file(tmp_path, name, data, why):
     p = tmp_path / name
     p.write_bytes(data)
     before = sha(p)
     with pytest.raises(MeshError) as e:
         load_asset(p)
-    assert "cannot read" in one_line(e) and name in one_line(e)
+    assert why in one_line(e) and name in one_line(e)
     assert sha(p) == before
 
 
@@ -299,7 +300,7 @@ def test_empty_mesh(tmp_path, text):
     p.write_text(text)
     with pytest.raises(MeshError) as e:
         load_asset(p)
-    assert "no triangles" in one_line(e) and "empty.obj" in one_line(e)
+    assert ("is empty (0 bytes)" if not text else "no triangles") in one_line(e) and "empty.obj" in one_line(e)
 
 
 def test_nan_vertices(tmp_path):

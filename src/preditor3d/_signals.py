@@ -16,7 +16,8 @@ _received: list[int] = []
 
 def _on_signal(signum, frame) -> None:  # noqa: ARG001 - signal handler signature
     _received.append(signum)
-    raise KeyboardInterrupt
+    if len(_received) == 1:  # a second Ctrl-C must not cut short the clean-up the first one started
+        raise KeyboardInterrupt
 
 
 def install_signal_handlers() -> None:

@@ -269,6 +269,9 @@ def _cmd_render(args) -> int:
     frame_of = _need_file(args.frame_of, "--frame-of mesh")
     n_views = 4
     if args.rig != "four":
+        count = args.rig.partition(":")[2].strip()
+        if args.rig.startswith("orbit:") and count.isdigit():  # the count first: orbit:10**9 builds no cameras
+            limits.check_range(int(count), 1, limits.MAX_VIEWS, "--rig orbit:N (the number of views)")
         try:
             n_views = len(rig_from_spec(args.rig, 0.5, limits.MIN_SIZE))
         except ValueError as exc:
@@ -531,8 +534,14 @@ def _os_error_line(exc: OSError) -> str:
 def _quiet_loaders(debug: bool) -> None:
     """The mesh loaders' warnings (trimesh's log, Python warnings) stay hidden unless --debug."""
     import logging
+    import os
     import warnings
 
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")  # weights are only ever read from disk
+    if not debug:  # read by transformers and diffusers when (lazily) imported: no load reports on stderr
+        os.environ.setdefault("TRANSFORMERS_VERBOSITY", "error")
+        os.environ.setdefault("DIFFUSERS_VERBOSITY", "error")
+        os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
     if debug:
         logging.basicConfig(level=logging.WARNING, format="%(name)s: %(levelname)s: %(message)s")
         return
@@ -546,6 +555,8 @@ def main(argv: list[str] | None = None) -> int:
     from ._signals import interrupted_by
 
     debug = "--debug" in (sys.argv[1:] if argv is None else argv)
+    safeio = sys.modules.get(f"{__package__}.safeio")  # outputs of earlier calls (tests) are not this run's
+    n_written = len(safeio.written_outputs()) if safeio else 0
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
@@ -567,7 +578,14 @@ def main(argv: list[str] | None = None) -> int:
         import signal
 
         name = "terminated" if signum == signal.SIGTERM else "interrupted"
-        print(f"preditor3d: {name}; nothing was written", file=sys.stderr)
+        from .safeio import written_outputs
+
+        done = written_outputs()[n_written:]  # a signal during or after the moves: the output is there
+        print(f"preditor3d: {name}; " + (f"{done[-1]} had already been written in full" if done
+                                         else "nothing was written"), file=sys.stderr)
+        if argv is None:  # the process is ending: further Ctrl-C must not kill it with a traceback
+            for s in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(s, signal.SIG_IGN)
         return 143 if signum == signal.SIGTERM else 130
     except SystemExit:
         raise

@@ -91,7 +91,10 @@ def _mtl_libraries(obj: Path) -> list[str]:
         for raw in fh:
             line = raw.strip()
             if line.startswith(b"mtllib"):
-                libs += [unquote(x.decode("utf-8", "replace")) for x in line.split()[1:]]
+                rest = unquote(line[6:].decode("utf-8", "replace")).strip()
+                # trimesh reads the whole rest of the line as one name (names with spaces): so do we, when
+                # that file is there; otherwise it is a list of names (the OBJ spec)
+                libs += [rest] if rest and (obj.parent / rest).is_file() else rest.split()
     return libs
 
 
@@ -104,7 +107,8 @@ def _mtl_maps(mtl: Path) -> list[str]:
     for line in mtl.read_text(errors="replace").splitlines():
         m = _MTL_MAP.match(line)
         if m and m.group(2).split():
-            out.append(m.group(2).split()[-1])
+            rest = m.group(2).strip()  # a name with spaces (as trimesh reads map_Kd), or options then a name
+            out.append(rest if (mtl.parent / rest).is_file() else rest.split()[-1])
     return out
 
 
@@ -216,7 +220,14 @@ def export_files(scene, out: Path) -> dict[str, bytes]:
     text, extra = trimesh.exchange.obj.export_obj(flat, return_texture=True, write_texture=False,
                                                   mtl_name=f"{stem}.mtl", header=None, include_color=False)
     files: dict[str, bytes] = {out.name: text.encode("utf-8")}
-    renamed = {k: f"{stem}_{k}" for k in extra if k != f"{stem}.mtl"}
+    renamed: dict[str, str] = {}
+    for k in extra:  # textures are named by material: keep the names plain files beside the output
+        if k != f"{stem}.mtl":
+            plain = re.sub(r"[^\w.-]+", "_", k, flags=re.ASCII).lstrip(".") or "texture"
+            name, n = f"{stem}_{plain}", 1
+            while name in renamed.values():
+                name, n = f"{stem}_{Path(plain).stem}-{n}{Path(plain).suffix}", n + 1
+            renamed[k] = name
     for k, data in extra.items():
         if k == f"{stem}.mtl":
             mtl = data.decode("utf-8")

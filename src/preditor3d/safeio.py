@@ -18,6 +18,7 @@ import os
 import shutil
 import signal
 import secrets
+import threading
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -30,6 +31,14 @@ STAGE_SUFFIX = ".partial"
 
 class OutputError(ValueError):
     """An output that cannot be written where asked, with a one-line reason."""
+
+
+_written: list[Path] = []
+
+
+def written_outputs() -> list[Path]:
+    """Outputs this process has moved into place in full (what an interrupt after them must not deny)."""
+    return list(_written)
 
 
 # ---------------------------------------------------------------------------------------------- helpers
@@ -95,6 +104,7 @@ class StagedOutput:
         self.option = option
         self.dir: Path | None = None
         self._committed = False
+        self.label = self.dest  # what the user named, for "already written" messages
 
     # -- checks ---------------------------------------------------------------------------------------
     def check(self, target: Path) -> None:
@@ -105,7 +115,7 @@ class StagedOutput:
                                   "output (an input is never overwritten, not even with --force)")
         if target.is_dir():
             raise OutputError(f"{_describe(target)} is a folder, where {self.option} needs to write a file")
-        if target.exists() and not self.force:
+        if (target.exists() or target.is_symlink()) and not self.force:  # a dangling link is a file too
             raise OutputError(f"{_describe(target)} already exists; pass --force to replace it (preditor3d "
                               "never overwrites a file it did not create in this run)")
 
@@ -163,6 +173,12 @@ class StagedOutput:
         finals = [self.dest / r for r in rels]
         for f in finals:
             self.check(f)
+        # Held back during the moves: the mask covers this thread only (another thread - BLAS, tqdm's
+        # monitor - may take a process signal and the interpreter would raise here), so the handlers are
+        # swapped too; a signal that came meanwhile is raised again once every file is in place.
+        held: list[int] = []
+        swap = threading.current_thread() is threading.main_thread()
+        previous = {s: signal.signal(s, lambda signum, frame: held.append(signum)) for s in _SIGNALS} if swap else {}
         old = signal.pthread_sigmask(signal.SIG_BLOCK, _SIGNALS)
         try:
             if not self.dest.exists():
@@ -174,8 +190,13 @@ class StagedOutput:
                     f.parent.mkdir(parents=True, exist_ok=True)
                     os.replace(self.dir / r, f)
             self._committed = True
+            _written.append(self.label)
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, old)
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+        for s in dict.fromkeys(held):
+            signal.raise_signal(s)
         return finals
 
 
@@ -185,6 +206,7 @@ def staged_file(out: Path, *, force: bool = False, inputs: Iterable[Path] = (), 
     name itself is checked at once, so a bad ``--out`` fails before any work."""
     out = Path(out)
     st = StagedOutput(out.parent if str(out.parent) else Path("."), force=force, inputs=inputs, option=option)
+    st.label = out
     if out.is_dir():
         raise OutputError(f"{option} {_describe(out)} is a folder; give a file name, e.g. {out / 'edited.glb'}")
     st.check(out)
