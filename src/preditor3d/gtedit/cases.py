@@ -8,16 +8,18 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+import trimesh
 from PIL import Image
 
 from ..asset import Asset, Part, load_asset, write_scene
 from ..cameras import Rig, four_view_rig
 from ..render import render
-from ..types import Frame, Regions2D, Views
+from ..types import Frame, GridSpec, Mask3D, Regions2D, Views
 from ..viewsio import read_cameras, read_masks, read_views, write_masks, write_views
 from . import masks as _masks
 from .edits import Edit, add_object, gltf_safe, recolour_part, remove_part, replace_part
 from .parts import default_part, group_key, part_groups, part_words, select_parts, stable_names
+from .region import region_mask as mesh_file_region_mask
 
 EditKind = Literal["replace", "remove", "recolour", "add"]
 KINDS: tuple[str, ...] = ("replace", "remove", "recolour", "add")
@@ -144,6 +146,21 @@ class Case:
         names = self.rig.view_names
         return Regions2D(original=_read_bool_pngs(self.path("regions_original"), names),
                          edited=_read_bool_pngs(self.path("regions_edited"), names))
+
+
+def region_mask(source: "str | Path | trimesh.Trimesh | Case", spec: GridSpec, frame: Frame | None = None,
+                margin_voxels: int = 1) -> Mask3D:
+    """The true region of a case on ``spec`` (unit frame of the original).
+
+    ``source`` is a case folder or :class:`Case` (its ``region.glb`` and the frame in ``case.json``), a
+    region mesh file, or a Trimesh; a mesh is in the original's own frame and needs ``frame`` (the
+    original's), which also overrides a case's frame when given.
+    """
+    if isinstance(source, (str, Path)) and Path(source).is_dir():
+        source = load_case(source)
+    if isinstance(source, Case):
+        return mesh_file_region_mask(source.region_path, spec, frame or source.frame, margin_voxels)
+    return mesh_file_region_mask(source, spec, frame, margin_voxels)
 
 
 def _read_bool_pngs(folder: Path, names: tuple[str, ...]) -> np.ndarray:

@@ -19,7 +19,6 @@ Cost: O(samples + box voxels); a 256³ grid around a part takes about a second.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import trimesh
@@ -29,9 +28,6 @@ from scipy.spatial import cKDTree
 from ..asset import flatten_parts
 from ..fields import lattice_samples as _lattice
 from ..types import Frame, GridSpec, Mask3D
-
-if TYPE_CHECKING:
-    from .cases import Case
 
 
 def lattice_samples(vertices: np.ndarray, faces: np.ndarray, spacing: float) -> np.ndarray:
@@ -81,27 +77,15 @@ def _concatenated(path: Path) -> trimesh.Trimesh:
     return trimesh.Trimesh(np.concatenate(verts), np.concatenate(faces), process=False, validate=False)
 
 
-def region_mask(source: "str | Path | trimesh.Trimesh | Case", spec: GridSpec, frame: Frame | None = None,
+def region_mask(source: "str | Path | trimesh.Trimesh", spec: GridSpec, frame: Frame | None = None,
                 margin_voxels: int = 1) -> Mask3D:
-    """The true region of a case on ``spec`` (unit frame of the original).
-
-    ``source`` is a case folder or :class:`~preditor3d.gtedit.cases.Case` (its ``region.glb`` and the
-    frame in ``case.json``), a region mesh file, or a Trimesh; a mesh is in the original's own frame and
-    needs ``frame`` (the original's), which also overrides a case's frame when given.
-    """
+    """A true region on ``spec`` (unit frame of the original): ``source`` is a region mesh file or a
+    Trimesh in the original's own frame, ``frame`` the original's. (A case's region:
+    :func:`preditor3d.gtedit.cases.region_mask`.)"""
     if isinstance(source, trimesh.Trimesh):
         mesh = source
-    elif hasattr(source, "region_path") and hasattr(source, "frame"):  # a loaded Case
-        frame = frame or source.frame
-        mesh = _concatenated(Path(source.region_path))
     else:
         path = Path(source)
-        if path.is_dir():
-            from .cases import load_case  # local: cases imports this module
-
-            case = load_case(path)
-            frame = frame or case.frame
-            path = case.region_path
         if not path.is_file():
             raise ValueError(f"source must be a case folder, a region mesh file or a Trimesh; {path} does not exist")
         mesh = _concatenated(path)
