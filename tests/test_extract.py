@@ -189,3 +189,10 @@ def test_character_output_validates_as_gltf(tmp_path, gltf_validator):
         assert isinstance(got.visual, trimesh.visual.TextureVisuals)
         np.testing.assert_allclose(got.visual.uv, part.mesh.visual.uv, atol=1e-6)
         np.testing.assert_allclose(got.vertices, part.mesh.vertices, atol=1e-6)
+
+
+def test_face_centroids_match_the_triangle_mean():
+    from preditor3d.extract import face_centroids
+
+    m = trimesh.creation.icosphere(subdivisions=2)
+    np.testing.assert_array_equal(face_centroids(m.vertices, m.faces, chunk=17), m.vertices[m.faces].mean(axis=1))

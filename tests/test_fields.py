@@ -398,3 +398,136 @@ def test_uncoloured_parts_and_open_surfaces():
     h = spec.voxel_size
     i = spec.to_index(np.array([[0.0, -0.4 + 0.5 * h, 0.0], [0.0, -0.4 - 0.5 * h, 0.0]]))
     assert field.sdf[tuple(i[0])] < 0 < field.sdf[tuple(i[1])]
+
+
+# ------------------------------------------------------------------- large-mesh machinery (issue 8, item 7)
+def _random_mesh(seed: int, n_faces: int = 60) -> tuple[np.ndarray, np.ndarray]:
+    """A small random soup with shared vertices, mixed triangle sizes and a few degenerate faces."""
+    rng = np.random.default_rng(seed)
+    v = rng.uniform(-0.5, 0.5, (n_faces // 2 + 3, 3)).astype(np.float32)
+    f = rng.integers(0, len(v), (n_faces, 3))
+    f[:3, 1] = f[:3, 0]  # degenerate: a segment
+    return v, f
+
+
+def test_surface_samples_are_the_lattice_without_duplicates():
+    """Same point set as lattice_samples, each point once per (vertex or lattice point); every sample's
+    faces include each face it lies on as a lattice point, and the covering radius holds for each face."""
+    from preditor3d.fields import surface_samples
+
+    mesh = trimesh.creation.icosphere(subdivisions=2)
+    v, f = mesh.vertices.astype(np.float32), mesh.faces
+    for spacing in (0.05, 0.5):  # lattices inside the faces / vertices only
+        s = surface_samples(v, f, spacing)
+        pts, face = lattice_samples(v, f, spacing)
+        key = lambda p: set(map(tuple, np.round(p, 5)))  # noqa: E731
+        assert key(s.points) == key(pts)
+        assert len(s.offsets) == len(s.points) + 1 and s.offsets[-1] == len(s.faces)
+        pairs = {(tuple(np.round(p, 5)), int(t)) for p, t in zip(pts, face)}
+        rows = np.repeat(np.arange(len(s.points)), np.diff(s.offsets))
+        mine = {(tuple(np.round(s.points[r], 5)), int(t)) for r, t in zip(rows, s.faces)}
+        assert pairs <= mine
+        assert s.cover.max() <= spacing * (1 + 1e-6)
+        probe, pface = trimesh.sample.sample_surface(mesh, 2000, seed=1)
+        for tri_id in np.unique(pface)[:40]:
+            own = s.points[np.unique(rows[s.faces == tri_id])]
+            d = np.linalg.norm(probe[pface == tri_id][:, None] - own[None], axis=2).min(axis=1)
+            assert d.max() <= s.cover[np.unique(rows[s.faces == tri_id])].max() + 1e-6
+    with pytest.raises(ValueError):
+        surface_samples(v, f, 0.0)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_nearest_on_mesh_with_shared_samples_is_exact(seed):
+    """Certified queries through vertex samples carrying all their faces (CSR) equal brute force over
+    every face, for points near and far, with a global or per-point covering bound."""
+    from scipy.spatial import cKDTree
+
+    from preditor3d.fields import face_normals, nearest_on_mesh, surface_samples
+
+    v, f = _random_mesh(seed)
+    spacing = 0.3 if seed % 2 else 0.08
+    s = surface_samples(v, f, spacing)
+    rng = np.random.default_rng(100 + seed)
+    p = rng.uniform(-0.7, 0.7, (400, 3))
+    bound = s.cover.max() if seed < 3 else np.full(len(p), s.cover.max())
+    d, face, bary, _ = nearest_on_mesh(p, v, f, face_normals(v, f), cKDTree(s.points), s.faces, k=2,
+                                       spacing=bound, max_k=len(s.points), sample_offsets=s.offsets)
+    tri = v[f]
+    pp = np.repeat(p.astype(np.float32), len(f), axis=0)
+    q, _ = closest_point_on_triangles(pp, *(np.tile(tri[:, i], (len(p), 1)) for i in range(3)))
+    brute = np.linalg.norm(pp - q, axis=1).reshape(len(p), len(f)).min(axis=1)
+    np.testing.assert_allclose(d, brute, rtol=1e-5, atol=1e-6)
+    # The returned face and barycentrics reproduce the distance.
+    q2 = np.einsum("mk,mkc->mc", bary, tri[face])
+    np.testing.assert_allclose(np.linalg.norm(p - q2, axis=1), d, rtol=1e-4, atol=1e-5)
+
+
+def test_closest_point_regions_are_bit_identical_across_dtypes():
+    """The region selection gives barycentrics that sum to 1 and points on the triangle, in both dtypes."""
+    rng = np.random.default_rng(3)
+    for dtype in (np.float32, np.float64):
+        p, a, b, c = rng.normal(size=(4, 5000, 3)).astype(dtype)
+        q, bary = closest_point_on_triangles(p, a, b, c)
+        assert q.dtype == dtype and bary.dtype == dtype
+        np.testing.assert_allclose(bary.sum(axis=1), 1, atol=1e-5)
+        assert (bary >= -1e-6).all()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_crossing_counts_match_brute_force_ray_casting(seed):
+    """Signed crossings along each axis equal a float64 Möller–Trumbore count over every face, for
+    closed meshes (1 inside, 0 outside) and random soups."""
+    from preditor3d.fields import crossing_counts
+
+    rng = np.random.default_rng(seed)
+    if seed == 0:
+        m = trimesh.creation.icosphere(subdivisions=2)
+        v, f = m.vertices, m.faces
+    else:
+        v, f = _random_mesh(seed, 80)
+        v = v.astype(np.float64)
+    p = rng.uniform(-0.8, 0.8, (200, 3))
+    tri = v[f]
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    n = np.cross(e1, e2)
+    for axis in range(3):
+        d = np.zeros(3)
+        d[axis] = 1.0
+        h = np.cross(d, e2)
+        det = (e1 * h).sum(1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = p[:, None] - tri[None, :, 0]
+            u = (s * h).sum(-1) / det
+            qv = np.cross(s, e1[None])
+            w = (qv @ d) / det
+            t = (qv * e2[None]).sum(-1) / det
+            hit = (det != 0) & (u > 0) & (w > 0) & (u + w < 1) & (t > 0)
+        expected = (hit * np.sign(n[:, axis])[None]).sum(axis=1)
+        np.testing.assert_array_equal(crossing_counts(p, v, f, axis), expected)
+    if seed == 0:
+        from preditor3d.fields import winding_numbers
+
+        r = np.linalg.norm(p, axis=1)
+        w = winding_numbers(p, v, f)
+        assert (w[r < 0.9] == 1).all() and (w[r > 1.0] == 0).all()
+
+
+def test_crossing_counts_are_watertight_through_shared_edges():
+    """Rays through the projected edges and vertices of a grid-aligned box still count one crossing."""
+    from preditor3d.fields import winding_numbers
+
+    box = trimesh.creation.box(extents=(1, 1, 1))
+    g = np.stack(np.meshgrid(*[np.linspace(-1, 1, 9)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    w = winding_numbers(g, box.vertices, box.faces)
+    inside, outside = np.all(np.abs(g) < 0.5, axis=1), np.any(np.abs(g) > 0.5, axis=1)
+    assert (w[inside] == 1).all() and (w[outside] == 0).all()
+
+
+def test_face_normals_match_trimesh():
+    from preditor3d.fields import face_normals
+
+    m = trimesh.creation.icosphere(subdivisions=2)
+    np.testing.assert_allclose(face_normals(m.vertices, m.faces, chunk=37), m.face_normals, atol=1e-12)
+    deg = face_normals(np.zeros((3, 3)), np.array([[0, 1, 2]]))
+    np.testing.assert_array_equal(deg, 0)

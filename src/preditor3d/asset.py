@@ -116,8 +116,10 @@ def _part_colors(mesh: trimesh.Trimesh, gltf: bool) -> tuple[np.ndarray, np.ndar
     """Per-corner linear colour factor (F,3,3), per-corner UV (F,3,2) and a linear texture or None."""
     faces = mesh.faces
     nf = len(faces)
-    ones = np.ones((nf, 3, 3), dtype=np.float32)
-    no_uv = np.zeros((nf, 3, 2), dtype=np.float32)
+    # Constant colours and missing UVs are read-only broadcast views (no memory per face): on a
+    # multi-million-face part these would otherwise be hundreds of MB of identical values.
+    ones = np.broadcast_to(np.float32(1.0), (nf, 3, 3))
+    no_uv = np.broadcast_to(np.float32(0.0), (nf, 3, 2))
     visual = mesh.visual
     vertex_linear = None
     attrs = getattr(visual, "vertex_attributes", None)
@@ -136,7 +138,7 @@ def _part_colors(mesh: trimesh.Trimesh, gltf: bool) -> tuple[np.ndarray, np.ndar
             image = getattr(mat, "image", None)
             if image is None and getattr(mat, "diffuse", None) is not None:
                 factor = srgb_to_linear(np.asarray(mat.diffuse, dtype=np.float32)[:3] / 255.0)
-        corner = ones * factor
+        corner = np.broadcast_to(factor.astype(np.float32), (nf, 3, 3))
         if vertex_linear is not None:
             corner = corner * vertex_linear[faces]
         uv = visual.uv
@@ -153,7 +155,7 @@ def _part_colors(mesh: trimesh.Trimesh, gltf: bool) -> tuple[np.ndarray, np.ndar
         return np.repeat(c[:, None, :], 3, axis=1), no_uv, None
     if vertex_linear is not None:
         return vertex_linear[faces], no_uv, None
-    return ones * srgb_to_linear(np.float32(DEFAULT_ALBEDO)), no_uv, None
+    return np.broadcast_to(srgb_to_linear(np.float32(DEFAULT_ALBEDO)), (nf, 3, 3)), no_uv, None
 
 
 def flatten_parts(scene: trimesh.Scene) -> list[Part]:
@@ -218,24 +220,27 @@ def asset_from_parts(parts: list[Part], frame: Frame | None = None, path: Path |
         faces.append(f + offset)
         offset += len(v)
         face_part.append(np.full(len(f), k, dtype=np.int32))
-        corner_c.append(c.astype(np.float32))
-        corner_uv.append(uv.astype(np.float32))
+        corner_c.append(np.asarray(c, dtype=np.float32))  # no copy when already float32
+        corner_uv.append(np.asarray(uv, dtype=np.float32))
         if tex is not None:
             face_tex.append(np.full(len(f), len(textures), dtype=np.int32))
             textures.append(tex)
         else:
             face_tex.append(np.full(len(f), -1, dtype=np.int32))
-    all_v = np.concatenate(verts)
-    all_f = np.concatenate(faces)
-    used = np.unique(all_f)
+    # One part: its arrays as they are (views stay views); several: concatenated.
+    join = (lambda xs: xs[0]) if len(parts) == 1 else np.concatenate  # noqa: E731
+    all_v = join(verts)
+    all_f = join(faces)
+    used = np.zeros(len(all_v), dtype=bool)  # referenced vertices, without sorting the face list
+    used[all_f.ravel()] = True
     if frame is None:
         try:
             frame = Frame.fit(all_v[used])
         except ValueError as exc:
             raise MeshError(f"{name}: {exc}") from None
     return Asset(path=path, frame=frame, parts=tuple(parts), vertices=frame.to_unit(all_v), faces=all_f,
-                 face_part=np.concatenate(face_part), corner_color=np.concatenate(corner_c),
-                 corner_uv=np.concatenate(corner_uv), face_texture=np.concatenate(face_tex),
+                 face_part=join(face_part), corner_color=join(corner_c),
+                 corner_uv=join(corner_uv), face_texture=join(face_tex),
                  textures=tuple(textures))
 
 

@@ -50,6 +50,15 @@ def faces_in(mask: Mask3D, points: np.ndarray) -> np.ndarray:
     return out
 
 
+def face_centroids(vertices: np.ndarray, faces: np.ndarray, chunk: int = 1 << 20) -> np.ndarray:
+    """(F,3) face centroids, in chunks (no (F,3,3) triangle array on multi-million-face meshes)."""
+    out = np.empty((len(faces), 3), dtype=np.float64)
+    for s in range(0, len(faces), chunk):
+        f = faces[s:s + chunk]
+        out[s:s + len(f)] = (vertices[f[:, 0]] + vertices[f[:, 1]] + vertices[f[:, 2]]) / 3.0
+    return out
+
+
 def decode_unit_mesh(mesh: trimesh.Trimesh, asset: Asset, gltf: bool = True) -> trimesh.Trimesh:
     """A decoded unit-frame mesh moved to the input's frame, colours stored for the output format."""
     srgb = np.asarray(mesh.visual.vertex_colors, dtype=np.float32)[:, :3] / 255.0 if len(mesh.vertices) else \
@@ -72,8 +81,7 @@ def assemble(asset: Asset, merged: Field, original: Field, keep_original: bool =
         full = Mask3D(merged.spec, np.ones(merged.spec.shape, dtype=bool))
         return {"decoded": decode_unit_mesh(marching_cubes(merged), asset, gltf)}, full
     region = changed_region(merged, original, where=where)
-    centroids = asset.vertices[asset.faces].mean(axis=1)
-    drop = faces_in(region, centroids)
+    drop = faces_in(region, face_centroids(asset.vertices, asset.faces))
     out: dict[str, trimesh.Trimesh] = {}
     for k, part in enumerate(asset.parts):
         sel = drop[asset.face_part == k]

@@ -32,11 +32,20 @@ def cast(mesh: trimesh.Trimesh, origins: np.ndarray, directions: np.ndarray, ray
          ) -> tuple[np.ndarray, np.ndarray]:
     """First hit per ray: (face id (R,) int64 with −1 for a miss, hit point (R,3) with NaN for a miss)."""
     engine = ray_engine or intersector(mesh)
-    tri, ray, loc = engine.intersects_id(origins, directions, multiple_hits=False, return_locations=True)
+    # Hit points from the hit faces' planes only: trimesh's return_locations would build the (F,3,3)
+    # triangle array and every face normal, which dominates on multi-million-face meshes.
+    tri, ray = engine.intersects_id(origins, directions, multiple_hits=False, return_locations=False)
+    v, f = np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces)[tri]
+    a = v[f[:, 0]]
+    n = np.cross(v[f[:, 1]] - a, v[f[:, 2]] - a)
+    o, d = np.asarray(origins, dtype=np.float64)[ray], np.asarray(directions, dtype=np.float64)[ray]
+    denom = np.einsum("ij,ij->i", d, n)
+    ok = denom != 0  # Embree hit it, so it is not parallel; guard degenerate faces anyway
+    t = np.einsum("ij,ij->i", a[ok] - o[ok], n[ok]) / denom[ok]
     face = np.full(len(origins), -1, dtype=np.int64)
     points = np.full((len(origins), 3), np.nan)
-    face[ray] = tri
-    points[ray] = loc
+    face[ray[ok]] = tri[ok]
+    points[ray[ok]] = o[ok] + t[:, None] * d[ok]
     return face, points
 
 
@@ -64,7 +73,9 @@ def render(asset: Asset, rig: Rig, ray_engine=None) -> Views:
         forward = np.concatenate([np.broadcast_to(-cam.c2w[:3, 2], (h * w, 3)) for cam in rig])
         cam_pos = np.concatenate([np.broadcast_to(cam.c2w[:3, 3], (h * w, 3)) for cam in rig])
         depth[hit] = np.einsum("ij,ij->i", points[hit] - cam_pos[hit], forward[hit])
-        fn = mesh.face_normals[f]
+        # Normals of the hit faces only (trimesh's face_normals would compute all F of them).
+        fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-30)
         # Face the viewer: normals of back-facing triangles are flipped, as a two-sided renderer shows them.
         flip = np.einsum("ij,ij->i", fn, dirs[hit]) > 0
         fn[flip] *= -1
