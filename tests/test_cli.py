@@ -330,3 +330,28 @@ def test_eval_missing_file_is_one_line(case, tmp_path, capsys):
     rc = main(["eval", str(case["mesh"]), str(tmp_path / "nope.glb"), "--source", "a", "--target", "b", "--no-clip"])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and err.startswith("preditor3d: error:") and "nope.glb" in err
+
+
+# ----------------------------------------------------------------------------------------------- demo
+def test_demo_runs_offline_and_never_overwrites(tmp_path, capsys, gltf_validator):
+    """The README's first command: the demo writes its page and a valid GLB; run again into the same
+    folder it refuses (its files exist), and with --force it replaces them."""
+    from preditor3d.demo import DEMO_FILES
+
+    out = tmp_path / "demo"
+    code, stdout, err = run_main(["demo", "--out", out, "--resolution", 48], capsys)
+    assert code == 0, err
+    assert stdout.strip() == f"demo written: open {out / 'index.html'}"
+    assert set(DEMO_FILES) <= {p.name for p in out.iterdir()} and (out / "case" / "case.json").is_file()
+    report = gltf_validator(out / "edited.glb")
+    assert report["issues"]["numErrors"] == 0, report["issues"]["messages"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["resolution"] == 48 and set(summary["seconds"]) == set(STAGES)
+    page = (out / "index.html").read_text()
+    assert all(name in page for name in ("before.png", "masks.png", "edited_views.png", "after.png", "edited.glb"))
+    before = digest(out)
+    code, _, err = run_main(["demo", "--out", out, "--resolution", 48], capsys)
+    assert code == 2 and "already exists; pass --force" in err and digest(out) == before
+    code, _, err = run_main(["demo", "--out", out, "--resolution", 48, "--force"], capsys)
+    assert code == 0, err
+    assert set(digest(out)) == set(before)  # the same files, replaced; nothing left beside them
