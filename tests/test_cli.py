@@ -355,3 +355,22 @@ def test_demo_runs_offline_and_never_overwrites(tmp_path, capsys, gltf_validator
     code, _, err = run_main(["demo", "--out", out, "--resolution", 48, "--force"], capsys)
     assert code == 0, err
     assert set(digest(out)) == set(before)  # the same files, replaced; nothing left beside them
+
+
+@pytest.fixture
+def full_disk(tmp_path):
+    """A 24 kB file system (tmpfs), where an edit's output cannot fit."""
+    where = tmp_path / "full"
+    where.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=24k", "tmpfs", str(where)],
+                      capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a small tmpfs here (needs root)")
+    yield where
+    subprocess.run(["umount", str(where)], capture_output=True)
+
+
+def test_full_disk_is_one_line_and_leaves_nothing(case, full_disk, capsys):
+    out = full_disk / "edited.obj"
+    expect_error(["edit", case["mesh"], "--masks", case["masks"], "--edited-views", case["edited"], "--out", out,
+                  "--resolution", 32], capsys, out, case["root"], "the disk is full")
+    assert list(full_disk.iterdir()) == []

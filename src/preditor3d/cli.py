@@ -523,7 +523,7 @@ def _os_error_line(exc: OSError) -> str:
     what = exc.strerror or _first_line(exc)
     where = f" {exc.filename}" if exc.filename else ""
     if exc.errno == errno.ENOSPC:
-        return f"the disk is full (writing{where}); free some space and run again — nothing was written"
+        return "the disk is full; free some space and run again (nothing was written)"
     if exc.errno in (errno.EACCES, errno.EPERM):
         return f"permission denied:{where or ' a file'}"
     if exc.errno == errno.EROFS:
