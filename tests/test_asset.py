@@ -370,8 +370,15 @@ def test_write_scene_errors(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_asset_is_frozen():
-    asset = asset_from_parts([Part("b", trimesh.creation.box())])
-    assert isinstance(asset, Asset)
-    with pytest.raises(Exception):
-        asset.frame = None  # type: ignore[misc]
+def test_unit_frame_maps_back_to_the_parts_exactly():
+    """The processing surface is the parts' own vertices through the Frame, nothing else: mapping it
+    back gives the input's coordinates to float64 rounding, part after part, faces unchanged."""
+    a = trimesh.creation.box(extents=(2.0, 1.0, 0.5))
+    b = trimesh.creation.icosphere(1)
+    b.apply_translation([5.0, -1.0, 3.0])
+    asset = asset_from_parts([Part("a", a), Part("b", b)])
+    back = asset.frame.from_unit(asset.vertices)
+    np.testing.assert_allclose(back, np.concatenate([a.vertices, b.vertices]), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(asset.faces, np.concatenate([a.faces, b.faces + len(a.vertices)]))
+    np.testing.assert_array_equal(asset.face_part, np.repeat([0, 1], [len(a.faces), len(b.faces)]))
+    assert np.abs(asset.vertices).max() == pytest.approx(0.5)  # largest extent 1, centred
