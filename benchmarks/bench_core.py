@@ -30,7 +30,7 @@ def _rss_mb() -> float:
 
 
 def _child(case_dirs: list[str], resolution: int, merges: list[str], queue) -> None:
-    from preditor3d.evaluate.bench import run_bench
+    from preditor3d.evaluate.runner import run_bench
     from preditor3d.gtedit import load_case
 
     cases = [load_case(d) for d in case_dirs]
@@ -47,7 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", help="also write all rows to this JSON file")
     args = p.parse_args(argv)
 
-    from preditor3d.evaluate.bench import CaseScore, ablation_table
+    from preditor3d.evaluate.report import ablation_table
+    from preditor3d.evaluate.runner import CaseScore
     from preditor3d.gtedit import make_cases
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -1010,7 +1010,7 @@ def test_bench_meshes_is_a_file(u, capsys):
 
 def test_bench_skips_a_broken_mesh_beside_a_good_one(u):
     """(A whole `bench --quick` run takes ~25 s on 2 cores; the choice it makes is tested directly.)"""
-    from preditor3d.evaluate.bench import usable_meshes
+    from preditor3d.evaluate.runner import usable_meshes
 
     folder = u.tmp / "meshes"
     folder.mkdir()

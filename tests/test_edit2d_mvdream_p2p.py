@@ -10,7 +10,8 @@ pytest.importorskip("transformers")
 
 from preditor3d.edit2d.mvdream.blend import BatchLayout  # noqa: E402
 from preditor3d.edit2d.mvdream.p2p import (  # noqa: E402
-    P2PController, align_tokens, attention_controller, refinement_edit, replacement_edit, token_edit,
+    P2PController, align_tokens, attention_controller, refinement_edit, refinement_mapper, replacement_edit,
+    token_edit,
 )
 from preditor3d.edit2d.mvdream.pipeline import MVDreamEditConfig, MVDreamEditor, with_config  # noqa: E402
 from preditor3d.edit2d.mvdream.testing import box_masks, synthetic_views, tiny_components, toy_tokenizer  # noqa: E402
@@ -46,11 +47,55 @@ def test_refinement_aligns_tokens_and_keeps_new_words(tok):
     np.testing.assert_array_equal(e.keep[:8], [0, 0, 1, 0, 1, 1, 1, 0])
     assert e.weights[0, 0] == e.weights[1, 1] == e.weights[2, 3] == e.weights[3, 7] == 1
     assert e.weights[:, 2].sum() == 0  # "red" has no source token
-    assert e.weights[4, 8] == 1  # padding follows the source's padding
+    assert e.weights[8, 8] == 1 and e.weights[:, 8].sum() == 1  # padding: the source's map at the same position
     assert align_tokens([5, 6, 7], [5, 9, 6, 7]) == [0, -1, 1, 2]
     assert token_edit(tok, "a cat", "a red cat", "auto", L).kind == "refine"
     assert token_edit(tok, "a cat", "a dog", "auto", L).kind == "replace"
     assert token_edit(tok, "a cat", "a dog", "none", L) is None
+
+
+# Expected mappers derived by hand from prompt-to-prompt's seq_aligner (gap 0, match +1, mismatch −1; a tie at
+# a cell goes left — the target token stays unaligned —, then up — a source token is skipped —, and only a
+# strictly better diagonal aligns; traceback from the bottom-right corner). Tokens: S = start, E = end of text.
+REFERENCE_MAPPERS = [
+    # S a red cat E → S a cat with a red hat E: at (4,7)…(4,4) "left" ties leave hat, red, a, with unaligned;
+    # (4,3) aligns cat↔cat; at (3,2) "up" skips the source's "red". So cat takes cat's map, red is new.
+    ("a red cat", "a cat with a red hat", [0, 1, 3, -1, -1, -1, -1, 4]),
+    # S a cat E → S a red cat E: cat↔cat, red new.
+    ("a cat", "a red cat", [0, 1, -1, 2, 3]),
+    # S a cat with a hat E → S a hat E: at (5,2) "up" beats the tying diagonal a↔a, so the target's "a" aligns
+    # with the source's *first* "a" (position 1), not the one before "hat" (position 4).
+    ("a cat with a hat", "a hat", [0, 1, 5, 6]),
+    # S a cat E → S a red cat with a hat E
+    ("a cat", "a red cat with a hat", [0, 1, -1, 2, -1, -1, -1, 3]),
+]
+
+
+@pytest.mark.parametrize("source,target,expected", REFERENCE_MAPPERS)
+def test_refinement_alignment_breaks_ties_as_prompt_to_prompt(tok, source, target, expected):
+    x, y = tok(source).input_ids, tok(target).input_ids
+    assert len(y) == len(expected)  # one toy token per word
+    assert align_tokens(x, y) == expected
+    mapper, alphas = refinement_mapper(x, y, L)
+    np.testing.assert_array_equal(mapper[: len(y)], expected)
+    np.testing.assert_array_equal(mapper[len(y):], np.arange(len(y), L))  # padding: position to position
+    np.testing.assert_array_equal(alphas, [float(m >= 0) for m in expected] + [1.0] * (L - len(y)))
+    e = refinement_edit(tok, source, target, L)
+    np.testing.assert_array_equal(e.keep, 1.0 - alphas)
+    for j, i in enumerate(mapper):
+        if alphas[j]:
+            assert e.weights[i, j] == 1 and e.weights[:, j].sum() == 1
+        else:
+            assert e.weights[:, j].sum() == 0
+
+
+def test_alignment_of_raw_sequences_and_edge_cases():
+    assert align_tokens([], [1, 2]) == [-1, -1]
+    assert align_tokens([1, 2], []) == []
+    assert align_tokens([1, 2, 3], [1, 2, 3]) == [0, 1, 2]
+    assert align_tokens([1, 2, 3], [4, 5, 6]) == [-1, -1, -1]  # mismatches never align (gap 0 beats −1)
+    # A repeated token: the tie at the last cell (1,2) goes left, so the *last* target 7 stays unaligned.
+    assert align_tokens([7], [7, 7]) == [0, -1]
 
 
 @pytest.fixture(scope="module")

@@ -93,13 +93,38 @@ def test_directional_metrics_input_errors():
         C.directional_metrics(img_o, img_e, to, te, w, np.zeros(4))
 
 
-def test_edit_phrases():
-    assert C.edit_phrases("a chicken riding a bike", "cat riding a bike") == ("cat", "object riding a bike")
-    assert C.edit_phrases("a cannon in a wooden cart", "a flamethrower in a wooden cart") == \
-        ("flamethrower", "a object in a wooden cart")
-    assert C.edit_phrases("a chicken wearing a hat", "a chicken") == ("wearing a hat", "a chicken")
+# F_TW / F_TG come from segment.concepts, the differ that also feeds Grounding DINO: (source, target, F_TW, F_TG)
+EDIT_TEXTS = [
+    ("a chicken riding a bike", "cat riding a bike", "cat", "object riding a bike"),      # the paper's example
+    ("a chicken riding a car", "a cat riding a car", "cat", "object riding a car"),       # swap
+    ("a pink monster", "a pink monster with sunglasses", "sunglasses", "a pink monster with object"),  # insertion
+    ("a sofa with a red pillow", "a sofa with no pillow", "pillow", "a sofa with object"),  # deletion, target's word
+    ("a sofa with a red pillow", "a sofa", "red pillow", "a sofa with object"),           # deletion, source's words
+    ("a cannon in a wooden cart", "a flamethrower in a wooden cart", "flamethrower", "object in a wooden cart"),
+    ("a chicken in a racing car", "a cat with a tail in a racing car", "cat and tail",
+     "object with object in a racing car"),                                                # several changes
+]
+
+
+@pytest.mark.parametrize("source,target,word,generic", EDIT_TEXTS, ids=[f"{p[0]}->{p[1]}" for p in EDIT_TEXTS])
+def test_edit_phrases_come_from_the_concept_differ(source, target, word, generic):
+    from preditor3d.segment.concepts import changing_concepts
+
+    assert C.edit_phrases(source, target) == (word, generic)
+    change = changing_concepts(source, target)
+    assert (change.edit_text, change.generic_prompt) == (word, generic)
+    # The edited phrase names what Grounding DINO grounds: what comes, or the head of what goes.
+    grounded = change.added or change.removed
+    assert all(any(p.split()[-1] in g for g in grounded) for p in change.edited)
+
+
+def test_edit_phrases_refuse_pairs_with_nothing_to_score():
     with pytest.raises(ValueError, match="no edit to score"):
         C.edit_phrases("a cat", "A cat")
+    with pytest.raises(ValueError, match="no changing concept.*--edit-word"):
+        C.edit_phrases("a cat sitting", "a cat standing")
+    with pytest.raises(ValueError, match="target prompt is empty"):
+        C.edit_phrases("a cat", " ")
 
 
 def test_preprocess_matches_openai_recipe():
@@ -287,7 +312,7 @@ def test_score_pair_end_to_end(tiny, tmp_path):
     # outside the region the shapes agree far better than inside it
     assert g["unedited_region_chamfer_vs_input"]["chamfer"] < 0.2 * g["edited_region_chamfer_vs_input"]["chamfer"]
     assert set(res["clip"]) == set(C.METRICS) and all(np.isfinite(v) for v in res["clip"].values())
-    assert res["inputs"]["edit_word"] == "cone" and res["inputs"]["generic"] == "a box and a object"
+    assert res["inputs"]["edit_word"] == "cone" and res["inputs"]["generic"] == "a box and object"
     im = res["images"]
     # Every pixel whose surface is outside the region is unchanged: PSNR is exact (+inf). SSIM stays below 1
     # only because its 11×11 window reads across the mask boundary (Edit3D-Bench's definition).

@@ -12,7 +12,9 @@ import json
 import pytest
 
 from preditor3d.cli import main
-from preditor3d.evaluate.bench import ablation_table, restricted_chamfer, run_bench, SurfaceRef, surface_samples
+from preditor3d.evaluate.geometry import SurfaceRef, restricted_chamfer, surface_samples
+from preditor3d.evaluate.report import ablation_table
+from preditor3d.evaluate.runner import run_bench
 from preditor3d.gtedit import load_case, make_cases
 from preditor3d.asset import load_asset
 from preditor3d.types import GridSpec, Mask3D

@@ -130,6 +130,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="diffusion edit steps (paper: 41)")
     src.add_argument("--guidance", type=_float_range(0.0, 100.0), default=10.0,
                      help="classifier-free guidance scale (paper: 10)")
+    src.add_argument("--guidance-source", type=_float_range(0.0, 100.0), default=10.0,
+                     help="guidance of the inversion's source branch (paper: 10, as --guidance; DDPM_inversion: 3.5)")
+    src.add_argument("--skip", type=_int_range(0, limits.MAX_STEPS), default=0,
+                     help="noisiest diffusion steps to leave out, fewer than --steps (default 0; DDPM_inversion "
+                     "skips 36 of 100)")
     src.add_argument("--dtype", choices=("float32", "float16", "bfloat16"), default=None,
                      help="precision of the diffusion model (default: float16 on GPU, float32 on CPU)")
     src.add_argument("--device", default="cpu", help="torch device for learned stages: cpu, cuda, cuda:N or mps")
@@ -342,6 +347,8 @@ def _cmd_edit(args) -> int:
     out = Path(args.out)
     if out.suffix.lower() not in MESH_SUFFIXES_OUT:
         raise CliError(f"--out must end in .glb, .obj or .ply, got {out.name!r}")
+    if args.edited_views is None and args.skip >= args.steps:
+        raise CliError(f"--skip must be smaller than --steps ({args.steps}), got {args.skip}")
     mesh = _need_file(args.mesh, "mesh file")
     masks_dir = None if args.masks == "auto" else _need_dir(args.masks, "masks folder")
     edited_dir = _need_dir(args.edited_views, "edited views folder")
@@ -389,7 +396,8 @@ def _cmd_edit(args) -> int:
     else:
         editor = EDITORS.create("mvdream", weights=args.weights, device=args.device, seed=args.seed,
                                 steps=args.steps, guidance=args.guidance, dtype=args.dtype,
-                                base_weights=args.base_weights)
+                                base_weights=args.base_weights, guidance_source=args.guidance_source,
+                                skip=args.skip)
     config = EditConfig(resolution=args.resolution or _default_resolution(),
                         merge=MergeConfig(mode=args.merge, dilation=args.dilation, theta=args.theta),
                         keep_original=not args.no_keep_original, progress=_progress(args))
@@ -469,7 +477,7 @@ def _cmd_eval(args) -> int:
 
 def _cmd_bench(args) -> int:
     from . import limits
-    from .evaluate.bench import BENCH_FILES, bench_command
+    from .evaluate.runner import BENCH_FILES, bench_command
     from .safeio import iter_files, staged_folder
 
     for a in args.resolution:

@@ -8,7 +8,8 @@ Symbols (the paper's, with N rendered views on a 360° orbit, N = 70 in the pape
   F_II^i, F_IE^i  L2-normalised CLIP image embeddings of view i of the input / edited shape
   F_TI, F_TE      L2-normalised text embeddings of the input (source) / edited (target) prompt
   F_TW            text embedding of the edited word or phrase ("cat" for "a chicken riding a bike" →
-                  "cat riding a bike"); F_TG the "generic" text ("object riding a bike")
+                  "cat riding a bike"); F_TG the "generic" text ("object riding a bike"); both texts come
+                  from ``segment.concepts`` (:func:`edit_phrases`), the differ that feeds grounding
   <·,·>           inner product; C(·,·) cosine (the paper calls it "cosine distance" but reports it with ↑,
                   i.e. uses the cosine *similarity*, as we do)
 
@@ -20,7 +21,6 @@ transformers (``openai/clip-vit-base-patch32``), imported lazily, from a local f
 from __future__ import annotations
 
 import os
-import re
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, Sequence
@@ -29,6 +29,7 @@ import numpy as np
 from PIL import Image
 
 from ..devices import require_device
+from ..segment.concepts import changing_concepts  # the prompt differ of an earlier stage (pure Python)
 from ..weights import ENV_VAR, Checkpoint, DamagedWeightsError, MissingWeightsError, WeightsSpec, first_existing, hf_cache_dir, resolve
 
 #: OpenAI CLIP's preprocessing (``clip.load(...)[1]``): resize the shortest side to 224 with bicubic
@@ -171,35 +172,25 @@ def directional_metrics(img_orig: np.ndarray, img_edit: np.ndarray, text_src: np
     return {k: v * CLIP_SCALE for k, v in values.items()}
 
 
-_WORD = re.compile(r"\S+")
+def edit_phrases(source: str, target: str) -> tuple[str, str]:
+    """F_TW's and F_TG's texts from a prompt pair, from the project's one prompt differ
+    (:func:`preditor3d.segment.concepts.changing_concepts`, which also feeds Grounding DINO): the edited
+    phrase as the target names it and the generic prompt with it replaced by "object".
 
-
-def edit_phrases(source: str, target: str, generic_word: str = "object") -> tuple[str, str]:
-    """F_TW's and F_TG's texts from a prompt pair, by a word-level diff (paper's example:
-    "a chicken riding a bike" → "cat riding a bike" gives ("cat", "object riding a bike")).
-
-    The words the prompts share at the start and end are kept; the target's differing middle is the edited
-    phrase and is replaced by ``generic_word`` in the generic text. A pure deletion (the target adds no
-    word) takes the removed source phrase as the edited phrase and the target itself as the generic text.
-    Pass the texts explicitly where this reading is not the one wanted.
+    The paper's example "a chicken riding a bike" → "cat riding a bike" gives ("cat", "object riding a
+    bike"); an insertion "a pink monster" → "a pink monster with sunglasses" gives "sunglasses"; a deletion
+    "a sofa with a red pillow" → "a sofa with no pillow" gives "pillow" (the target's own word for it).
+    Raises ValueError when the prompts are the same or change no concept (pass the texts explicitly then).
     """
-    s, t = _WORD.findall(source), _WORD.findall(target)
-    if not t:
+    if not isinstance(target, str) or not target.strip():
         raise ValueError("target prompt is empty")
-    if [w.lower() for w in s] == [w.lower() for w in t]:
+    if isinstance(source, str) and source.lower().split() == target.lower().split():
         raise ValueError(f"source and target prompts are the same ({target!r}): there is no edit to score")
-    low_s, low_t = [w.lower() for w in s], [w.lower() for w in t]
-    pre = 0
-    while pre < min(len(s), len(t)) and low_s[pre] == low_t[pre]:
-        pre += 1
-    suf = 0
-    while suf < min(len(s), len(t)) - pre and low_s[-1 - suf] == low_t[-1 - suf]:
-        suf += 1
-    mid_t = t[pre:len(t) - suf]
-    if not mid_t:
-        return " ".join(s[pre:len(s) - suf]), target.strip()
-    generic = t[:pre] + [generic_word] + t[len(t) - suf:]
-    return " ".join(mid_t), " ".join(generic)
+    change = changing_concepts(source, target)
+    if change.kind == "none" or not change.edit_text:
+        raise ValueError(f"no changing concept between {source!r} and {target!r}: name the edited phrase and the "
+                         "generic text explicitly (--edit-word, --generic)")
+    return change.edit_text, change.generic_prompt
 
 
 def clip_preprocess(rgb: np.ndarray, size: int = 224) -> np.ndarray:

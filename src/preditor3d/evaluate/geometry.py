@@ -19,13 +19,17 @@ Conventions (the literature mixes them; every result says which one it holds):
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Union
+from typing import TYPE_CHECKING, Callable, Union
 
 import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from ..fields import lattice_samples, nearest_on_mesh
 from ..types import Mask3D
+
+if TYPE_CHECKING:
+    from ..asset import Asset
 
 #: The paper's reporting factor for Chamfer distances (Tab. 5: "multiplied by 10³").
 CHAMFER_SCALE = 1e3
@@ -216,3 +220,74 @@ def region_chamfer(output_mesh: trimesh.Trimesh, reference_mesh: trimesh.Trimesh
     if voxel_size is not None:
         a, b = voxel_downsample(a, voxel_size), voxel_downsample(b, voxel_size)
     return _chamfer_allow_empty(a, b, squared)
+
+
+# ------------------------------------------- exact point-to-surface distances (the bench's scores)
+#: Lattice spacing of the reference surfaces (unit frame): distances are certified exact.
+SPACING = 0.004
+
+
+@dataclass
+class SurfaceRef:
+    """A reference surface with what exact point-to-surface queries need."""
+
+    asset: "Asset"
+    tree: cKDTree
+    sample_face: np.ndarray
+    normals: np.ndarray
+
+    @staticmethod
+    def of(asset: "Asset") -> "SurfaceRef":
+        mesh = asset.unit_mesh()
+        pts, face = lattice_samples(asset.vertices, asset.faces, spacing=SPACING)
+        return SurfaceRef(asset, cKDTree(pts), face, np.asarray(mesh.face_normals))
+
+    def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Exact distance to the surface and the sRGB colour at the closest surface point."""
+        if len(points) == 0:
+            return np.zeros(0), np.zeros((0, 3), np.float32)
+        d, f, b, _ = nearest_on_mesh(points, self.asset.vertices, self.asset.faces, self.normals, self.tree,
+                                     self.sample_face, k=8, spacing=SPACING)
+        return d, self.asset.sample_color(f, b)
+
+
+def surface_samples(asset: "Asset", n: int = EDIT3D_POINTS, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` area-uniform points on the asset (unit frame) and their sRGB colours."""
+    mesh = asset.unit_mesh()
+    if len(mesh.faces) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.float32)
+    pts, face = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    bary = trimesh.triangles.points_to_barycentric(mesh.triangles[face], pts)
+    return pts, asset.sample_color(face, np.clip(bary, 0, 1))
+
+
+def _inside(mask: Mask3D, points: np.ndarray) -> np.ndarray:
+    idx = mask.spec.to_index(points)
+    ok = np.all((idx >= 0) & (idx < mask.spec.resolution), axis=1)
+    out = np.zeros(len(points), dtype=bool)
+    out[ok] = mask.data[tuple(idx[ok].T)]
+    return out
+
+
+def restricted_chamfer(a: tuple[SurfaceRef, np.ndarray], b: tuple[SurfaceRef, np.ndarray], region: Mask3D,
+                       inside: bool) -> float:
+    """Mean of the two directed mean point-to-surface distances, over samples inside/outside ``region``.
+
+    ``a`` and ``b`` are (surface, samples) pairs. A direction with no samples is left out; none at all → 0.
+    """
+    terms = []
+    for (src_pts, dst) in ((a[1], b[0]), (b[1], a[0])):
+        keep = _inside(region, src_pts) == inside
+        if keep.any():
+            terms.append(float(dst.query(src_pts[keep])[0].mean()))
+    return float(np.mean(terms)) if terms else 0.0
+
+
+def colour_error(out_pts: np.ndarray, out_rgb: np.ndarray, ref: SurfaceRef, region: Mask3D) -> float:
+    """Mean absolute sRGB difference (0–1) between output surface points outside ``region`` and the
+    reference colour at their nearest reference surface point."""
+    keep = ~_inside(region, out_pts)
+    if not keep.any():
+        return 0.0
+    _, rgb = ref.query(out_pts[keep])
+    return float(np.abs(out_rgb[keep] - rgb).mean())

@@ -3,9 +3,19 @@
 from __future__ import annotations
 
 import math
-from typing import Any, Iterable
+import html
+import json
+from dataclasses import asdict
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Iterable
 
+import numpy as np
+
+from ..merge import MODES
 from .clip import METRICS
+
+if TYPE_CHECKING:
+    from .runner import CaseScore
 
 #: Labels of the geometry entries of ``score_pair`` (lower is better for Chamfer, higher for F-score).
 GEOMETRY_LABELS = {
@@ -87,3 +97,111 @@ def mean_rows(rows: Iterable[dict[str, float]]) -> dict[str, float]:
             if math.isfinite(v):
                 sums.setdefault(k, []).append(v)
     return {k: sum(v) / len(v) for k, v in sums.items()}
+
+
+# ------------------------------------------------------------------ the bench report
+def ablation_table(scores: list[CaseScore]) -> str:
+    """Markdown: per case, Chamfer to the input outside the region for none / copy / average, colour error,
+    and the inside-region Chamfer to the ground truth (output vs doing nothing)."""
+    lines = ["| case | regions | A | merge | CD to input outside (voxels) | CD outside ×10³ | colour err outside | "
+             "CD to GT inside ×10³ | input's CD to GT inside ×10³ | 3D mask IoU |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for s in scores:
+        lines.append(f"| {s.case} | {s.regions} | {s.resolution} | {s.merge} | {s.chamfer_outside_voxels:.3f} | "
+                     f"{s.chamfer_outside_e3:.3f} | {s.colour_error_outside:.4f} | {s.chamfer_inside_gt_e3:.2f} | "
+                     f"{s.chamfer_inside_input_e3:.2f} | {s.mask_iou:.2f} |")
+    means = {}
+    for s in scores:
+        means.setdefault((s.regions, s.resolution, s.merge), []).append(s)
+    lines += ["", "| regions | A | merge | mean CD outside (voxels) | mean CD outside ×10³ | mean colour err | "
+                  "mean CD to GT inside ×10³ | mean input CD to GT inside ×10³ | mean 3D mask IoU |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for (r, a, m), group in means.items():
+        lines.append(f"| {r} | {a} | {m} | {np.mean([g.chamfer_outside_voxels for g in group]):.3f} | "
+                     f"{np.mean([g.chamfer_outside_e3 for g in group]):.3f} | "
+                     f"{np.mean([g.colour_error_outside for g in group]):.4f} | "
+                     f"{np.mean([g.chamfer_inside_gt_e3 for g in group]):.2f} | "
+                     f"{np.mean([g.chamfer_inside_input_e3 for g in group]):.2f} | "
+                     f"{np.mean([g.mask_iou for g in group]):.2f} |")
+    return "\n".join(lines)
+
+
+def clip_table(scores: list[CaseScore]) -> str:
+    """Markdown: the CLIP direction metrics (×100) of the runs that have them."""
+    rows = [s for s in scores if s.clip]
+    if not rows:
+        return "No CLIP metrics (no CLIP weights found)."
+    keys = [k for k in rows[0].clip if isinstance(rows[0].clip[k], (int, float))]
+    lines = ["| case | regions | A | " + " | ".join(keys) + " |", "| --- | --- | --- |" + " --- |" * len(keys)]
+    for s in rows:
+        lines.append(f"| {s.case} | {s.regions} | {s.resolution} | " +
+                     " | ".join(f"{float(s.clip[k]):.2f}" for k in keys) + " |")
+    return "\n".join(lines)
+
+
+def runtime_table(scores: list[CaseScore]) -> str:
+    """Markdown: mean seconds per stage for each resolution."""
+    stages: list[str] = []
+    for s in scores:
+        stages += [k for k in s.seconds if k not in stages]
+    lines = ["| A | " + " | ".join(stages) + " | merge stage (after the edit) |",
+             "| --- |" + " --- |" * (len(stages) + 1)]
+    for a in sorted({s.resolution for s in scores}):
+        group = [s for s in scores if s.resolution == a]
+        cells = [f"{np.mean([g.seconds.get(k, 0.0) for g in group]):.2f}" for k in stages]
+        lines.append(f"| {a} | " + " | ".join(cells) + f" | {np.mean([g.seconds_merge_stage for g in group]):.2f} |")
+    return "\n".join(lines)
+
+
+def write_report(scores: list[CaseScore], out: Path, title: str = "preditor3d bench",
+                 notes: list[str] | None = None) -> dict[str, Path]:
+    """Markdown, JSON, PNG plots and an HTML page into ``out``; returns their paths."""
+    out.mkdir(parents=True, exist_ok=True)
+    conv = ("Chamfer: mean of the two directed mean exact point-to-surface distances, 20,480 area-uniform "
+            "samples per mesh, unit frame of the input (largest extent 1); 'outside' drops samples within "
+            "dilation + 3 voxels of the true region, 'inside' keeps only those. Colour error: mean |ΔsRGB| "
+            "outside. 3D mask IoU: M_i ∪ M_e against the true region voxelised with a 1-voxel margin.")
+    md = (f"# {title}\n\n{conv}\n\n" + "".join(f"- {n}\n" for n in notes or []) +
+          f"\n## Ablation (merge)\n\n{ablation_table(scores)}\n\n## Runtime (s)\n\n{runtime_table(scores)}\n"
+          f"\n## CLIP direction metrics (×100)\n\n{clip_table(scores)}\n")
+    paths = {"markdown": out / "bench.md", "json": out / "bench.json", "html": out / "index.html"}
+    paths["markdown"].write_text(md)
+    paths["json"].write_text(json.dumps([asdict(s) | {"seconds_merge_stage": s.seconds_merge_stage}
+                                         for s in scores], indent=1))
+    plots = _plots(scores, out)
+    paths.update(plots)
+    imgs = "".join(f"<img src='{p.name}' alt='{html.escape(k)}' style='max-width:100%'>" for k, p in plots.items())
+    paths["html"].write_text(f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}"
+                             f"</title></head><body style='font-family:sans-serif;margin:2em'>"
+                             f"<pre>{html.escape(md)}</pre>{imgs}</body></html>")
+    return paths
+
+
+def _plots(scores: list[CaseScore], out: Path) -> dict[str, Path]:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:  # plots are optional: the tables say everything
+        return {}
+    paths = {}
+    merges = [m for m in MODES if any(s.merge == m for s in scores)]
+    scores = [s for s in scores if s.regions == scores[0].regions]
+    cases = sorted({(s.case, s.resolution) for s in scores})
+    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(cases)), 4))
+    width = 0.8 / max(len(merges), 1)
+    for j, m in enumerate(merges):
+        vals = [next((s.chamfer_outside_voxels for s in scores if (s.case, s.resolution) == c and s.merge == m),
+                     np.nan) for c in cases]
+        ax.bar(np.arange(len(cases)) + j * width, vals, width, label=m)
+    ax.set_xticks(np.arange(len(cases)) + width * (len(merges) - 1) / 2)
+    ax.set_xticklabels([f"{c}\nA={a}" for c, a in cases], fontsize=7)
+    ax.set_ylabel(f"Chamfer to input outside region (voxels), regions={scores[0].regions}")
+    ax.set_yscale("symlog", linthresh=0.01)
+    ax.legend()
+    fig.tight_layout()
+    paths["plot_ablation"] = out / "ablation.png"
+    fig.savefig(paths["plot_ablation"], dpi=100)
+    plt.close(fig)
+    return paths

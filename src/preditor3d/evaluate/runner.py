@@ -1,7 +1,10 @@
-"""The ground-truth benchmark: run the pipeline on ground-truth cases and score it against the truth.
+"""Running evaluations: :func:`score_pair` scores one (original, edited) mesh pair, as ``preditor3d
+eval`` does; :func:`run_bench` and :func:`bench_command` run the pipeline on ground-truth cases and score
+it against the truth, as ``preditor3d bench`` does. The metrics are in :mod:`.geometry`, :mod:`.images`
+and :mod:`.clip`; the tables and pages in :mod:`.report`.
 
-For each case (a folder of :mod:`preditor3d.gtedit`) and each merge mode, the edited views the case
-provides go through the core pipeline; the output is scored in the original's unit frame:
+For each ground-truth case and each merge mode, the edited views the case provides go through the core
+pipeline; the output is scored in the original's unit frame:
 
 * **outside** — the unedited region: Chamfer from output to input restricted to points outside the true
   region dilated by ``dilation + 3`` voxels (both directions, exact point-to-surface distances from
@@ -13,101 +16,220 @@ provides go through the core pipeline; the output is scored in the original's un
   against the ground-truth edited mesh, and the same number for the unedited input (what doing nothing
   scores).
 * **mask IoU** — M_i ∪ M_e against the true region voxelised on the run's grid.
-
-The paper's ablation table reports Chamfer to the input for none / copy / average.
 """
 
 from __future__ import annotations
 
-import json
 import shutil
+import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import TYPE_CHECKING, Any, Callable, Iterable
 
 import numpy as np
-import trimesh
-from scipy.spatial import cKDTree
 
-from ..asset import Asset, Part, asset_from_parts, load_asset
+from ..asset import Part, asset_from_parts, load_asset
+from ..cameras import DEFAULT_ELEVATION, DEFAULT_SIZE, orbit_rig
 from ..edit2d import ProvidedEditor
-from ..fields import lattice_samples, nearest_on_mesh
 from ..merge import MODES, MergeConfig
 from ..pipeline import EditConfig, run_edit
 from ..render import render
-from ..types import Mask3D
+from ..types import Views
+from .clip import CLIP_VIEWS, edit_phrases
+from .geometry import (CHAMFER_SCALE, EDIT3D_POINTS, Region, SurfaceRef, chamfer, colour_error, fscore,
+                       region_chamfer, region_contains, restricted_chamfer, sample_surface, surface_samples)
+from .images import masked_psnr, masked_ssim
+from .report import write_report
 
-POINTS = 20480
-#: Lattice spacing of the reference surfaces (unit frame): distances are certified exact.
-SPACING = 0.004
-
-
-@dataclass
-class SurfaceRef:
-    """A reference surface with what exact point-to-surface queries need."""
-
-    asset: Asset
-    tree: cKDTree
-    sample_face: np.ndarray
-    normals: np.ndarray
-
-    @staticmethod
-    def of(asset: Asset) -> "SurfaceRef":
-        mesh = asset.unit_mesh()
-        pts, face = lattice_samples(asset.vertices, asset.faces, spacing=SPACING)
-        return SurfaceRef(asset, cKDTree(pts), face, np.asarray(mesh.face_normals))
-
-    def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Exact distance to the surface and the sRGB colour at the closest surface point."""
-        if len(points) == 0:
-            return np.zeros(0), np.zeros((0, 3), np.float32)
-        d, f, b, _ = nearest_on_mesh(points, self.asset.vertices, self.asset.faces, self.normals, self.tree,
-                                     self.sample_face, k=8, spacing=SPACING)
-        return d, self.asset.sample_color(f, b)
+if TYPE_CHECKING:  # only for hints: importing them must not pull torch
+    from ..asset import Asset
+    from ..cameras import Rig
+    from .clip import ClipScorer
 
 
-def surface_samples(asset: Asset, n: int = POINTS, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """``n`` area-uniform points on the asset (unit frame) and their sRGB colours."""
-    mesh = asset.unit_mesh()
-    if len(mesh.faces) == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3), np.float32)
-    pts, face = trimesh.sample.sample_surface(mesh, n, seed=seed)
-    bary = trimesh.triangles.points_to_barycentric(mesh.triangles[face], pts)
-    return pts, asset.sample_color(face, np.clip(bary, 0, 1))
+@dataclass(frozen=True)
+class EvalConfig:
+    """Options of :func:`score_pair`."""
+
+    views: int = CLIP_VIEWS
+    """Views on the 360° orbit rendered of each mesh (the paper's N = 70)."""
+    size: int = DEFAULT_SIZE
+    """Render size in pixels (square); CLIP resizes to its 224."""
+    elevation: float = DEFAULT_ELEVATION
+    """Orbit elevation in degrees."""
+    points: int = EDIT3D_POINTS
+    """Surface samples per mesh for Chamfer / F-score (Edit3D-Bench: 20,480)."""
+    seed: int = 0
+    """Seed of the surface sampling (the same for both meshes)."""
+    squared: bool = False
+    """Chamfer on squared distances instead of distances (Edit3D-Bench: unsquared)."""
+    voxel_size: float | None = None
+    """Down-sample region-restricted samples on this voxel size first (Edit3D-Bench: 0.01); None: off."""
+    tau: float = 0.01
+    """F-score threshold in unit-frame units (1% of the original's largest extent)."""
+    chamfer_scale: float = CHAMFER_SCALE
+    """Factor on reported Chamfer distances (the paper's ×10³)."""
+
+    def __post_init__(self) -> None:
+        if self.views < 1:
+            raise ValueError(f"views must be at least 1, got {self.views}")
+        if self.size < 8:
+            raise ValueError(f"size must be at least 8 pixels, got {self.size}")
+        if self.points < 1:
+            raise ValueError(f"points must be at least 1, got {self.points}")
+        if not self.tau > 0:
+            raise ValueError(f"tau must be positive, got {self.tau}")
 
 
-def _inside(mask: Mask3D, points: np.ndarray) -> np.ndarray:
-    idx = mask.spec.to_index(points)
-    ok = np.all((idx >= 0) & (idx < mask.spec.resolution), axis=1)
-    out = np.zeros(len(points), dtype=bool)
-    out[ok] = mask.data[tuple(idx[ok].T)]
-    return out
+def _hit_points(views: Views) -> tuple[np.ndarray, np.ndarray]:
+    """Flat indices (K,) of the pixels that see the surface, and the unit-frame points (K,3) they see.
 
-
-def restricted_chamfer(a: tuple[SurfaceRef, np.ndarray], b: tuple[SurfaceRef, np.ndarray], region: Mask3D,
-                       inside: bool) -> float:
-    """Mean of the two directed mean point-to-surface distances, over samples inside/outside ``region``.
-
-    ``a`` and ``b`` are (surface, samples) pairs. A direction with no samples is left out; none at all → 0.
+    Pixel (i, j) of a camera looks along (x, y, −1) in camera axes with x = (j + ½ − W/2)/f and
+    y = −(i + ½ − H/2)/f (cameras.py's convention); times the depth z this is the camera-space point.
     """
-    terms = []
-    for (src_pts, dst) in ((a[1], b[0]), (b[1], a[0])):
-        keep = _inside(region, src_pts) == inside
-        if keep.any():
-            terms.append(float(dst.query(src_pts[keep])[0].mean()))
-    return float(np.mean(terms)) if terms else 0.0
+    if views.depth is None:
+        raise ValueError("views carry no depth (rendered views are needed to locate pixels in 3D)")
+    n, h, w = views.alpha.shape
+    z = views.depth.reshape(-1).astype(np.float64)
+    flat = np.flatnonzero(np.isfinite(z))
+    z = z[flat]
+    view, rest = np.divmod(flat, h * w)
+    i, j = np.divmod(rest, w)
+    focal = np.array([cam.focal for cam in views.rig])[view]
+    c2w = np.stack([np.asarray(cam.c2w, dtype=np.float64) for cam in views.rig])
+    cam = (z * (j + 0.5 - w / 2.0) / focal, -z * (i + 0.5 - h / 2.0) / focal, -z)  # camera space
+    world = np.stack([c2w[view, r, 0] * cam[0] + c2w[view, r, 1] * cam[1] + c2w[view, r, 2] * cam[2]
+                      + c2w[view, r, 3] for r in range(3)], axis=1)
+    return flat, world
 
 
-def colour_error(out_pts: np.ndarray, out_rgb: np.ndarray, ref: SurfaceRef, region: Mask3D) -> float:
-    """Mean absolute sRGB difference (0–1) between output surface points outside ``region`` and the
-    reference colour at their nearest reference surface point."""
-    keep = ~_inside(region, out_pts)
-    if not keep.any():
-        return 0.0
-    _, rgb = ref.query(out_pts[keep])
-    return float(np.abs(out_rgb[keep] - rgb).mean())
+def surface_points(views: Views) -> np.ndarray:
+    """(N,H,W,3) unit-frame point seen at each pixel (NaN on background), from the depth along the axis."""
+    flat, world = _hit_points(views)
+    out = np.full((views.alpha.size, 3), np.nan)
+    out[flat] = world
+    return out.reshape(views.alpha.shape + (3,))
 
 
+def region_pixels(views: Views, region: Region) -> np.ndarray:
+    """(N,H,W) bool: pixels whose visible surface point lies inside the 3D ``region``."""
+    flat, world = _hit_points(views)
+    out = np.zeros(views.alpha.size, dtype=bool)
+    out[flat] = region_contains(region, world)
+    return out.reshape(views.alpha.shape)
+
+
+def _timed(timings: dict[str, float], name: str, t0: float) -> float:
+    t1 = time.perf_counter()
+    timings[name] = round(t1 - t0, 4)
+    return t1
+
+
+def score_pair(original_mesh_path: str | Path, edited_mesh_path: str | Path, source: str, target: str,
+               clip: "ClipScorer | None" = None, *, region: Region | None = None,
+               ground_truth_mesh_path: str | Path | None = None, edit_word: str | None = None,
+               generic: str | None = None, config: EvalConfig | None = None,
+               renderer: Callable[["Asset", "Rig"], Views] | None = None,
+               loader: Callable[..., "Asset"] | None = None) -> dict[str, Any]:
+    """Score one edit. Returns plain values (JSON-ready) grouped as ``inputs``, ``conventions``,
+    ``geometry``, ``clip`` (None without a scorer), ``images`` and ``timings`` (seconds).
+
+    1. Load the original, and the edited mesh (and a ground truth) **in the original's unit frame**.
+    2. Geometry: Chamfer and F-score of the edited mesh against the input (paper Tab. 5) and the ground
+       truth; with a ``region``, the unedited-region and edited-region variants against each.
+    3. Render both on one ``config.views``-view orbit framed to fit both meshes.
+    4. CLIP (if ``clip``): the directional metrics, F_TW / F_TG from :func:`edit_phrases` unless given.
+    5. Images: PSNR / SSIM over pixels whose surface lies outside ``region`` in both renders (all
+       pixels, background included as in Edit3D-Bench, when no region is given).
+
+    ``renderer`` (default :func:`preditor3d.render.render`) and ``loader`` (default
+    :func:`preditor3d.asset.load_asset`, called as ``loader(path, frame=...)``) can be replaced.
+    """
+    cfg = config or EvalConfig()
+    if renderer is None:
+        from ..render import render as renderer
+    if loader is None:
+        from ..asset import load_asset as loader
+    timings: dict[str, float] = {}
+    t = time.perf_counter()
+
+    # 1. Both meshes in the original's unit frame.
+    original = loader(original_mesh_path)
+    edited = loader(edited_mesh_path, frame=original.frame)
+    truth = loader(ground_truth_mesh_path, frame=original.frame) if ground_truth_mesh_path is not None else None
+    t = _timed(timings, "load", t)
+
+    # 2. Geometry.
+    m_orig, m_edit = original.unit_mesh(), edited.unit_mesh()
+    p_orig = sample_surface(m_orig, cfg.points, cfg.seed)
+    p_edit = sample_surface(m_edit, cfg.points, cfg.seed)
+    s = cfg.chamfer_scale
+    geometry: dict[str, Any] = {
+        "chamfer_vs_input": chamfer(p_edit, p_orig, cfg.squared).to_dict(s),
+        "fscore_vs_input": fscore(p_edit, p_orig, cfg.tau).to_dict(),
+    }
+    references = [("input", m_orig)]
+    if truth is not None:
+        m_truth = truth.unit_mesh()
+        p_truth = sample_surface(m_truth, cfg.points, cfg.seed)
+        geometry["chamfer_vs_truth"] = chamfer(p_edit, p_truth, cfg.squared).to_dict(s)
+        geometry["fscore_vs_truth"] = fscore(p_edit, p_truth, cfg.tau).to_dict()
+        references.append(("truth", m_truth))
+    if region is not None:
+        for ref_name, ref_mesh in references:
+            for inside, side in ((False, "unedited"), (True, "edited")):
+                geometry[f"{side}_region_chamfer_vs_{ref_name}"] = region_chamfer(
+                    m_edit, ref_mesh, region, inside=inside, n=cfg.points, seed=cfg.seed,
+                    squared=cfg.squared, voxel_size=cfg.voxel_size).to_dict(s)
+    t = _timed(timings, "geometry", t)
+
+    # 3. One orbit for both, framed to the larger of the two.
+    rig = orbit_rig(cfg.views, radius=max(original.radius, edited.radius), size=cfg.size,
+                    elevation=cfg.elevation)
+    v_orig, v_edit = renderer(original, rig), renderer(edited, rig)
+    t = _timed(timings, "render", t)
+
+    # 4. Directional CLIP.
+    clip_scores = None
+    if clip is not None:
+        if edit_word is None or generic is None:
+            w, g = edit_phrases(source, target)
+            edit_word = w if edit_word is None else edit_word
+            generic = g if generic is None else generic
+        clip_scores = clip.score(v_orig.rgb, v_edit.rgb, source, target, edit_word, generic)
+        t = _timed(timings, "clip", t)
+
+    # 5. Image metrics outside the edit region.
+    if region is not None:
+        keep = ~(region_pixels(v_orig, region) | region_pixels(v_edit, region))
+    else:
+        keep = np.ones(v_orig.alpha.shape, dtype=bool)
+    images = {"psnr": masked_psnr(v_edit.rgb, v_orig.rgb, keep), "ssim": masked_ssim(v_edit.rgb, v_orig.rgb, keep),
+              "keep_fraction": float(keep.mean()), "masked": region is not None}
+    _timed(timings, "images", t)
+
+    conventions = {
+        "frame": "unit frame of the original mesh (bounding box centred, largest extent 1); the edited mesh "
+                 "mapped by the same frame",
+        "chamfer": f"{'squared ' if cfg.squared else ''}L2, mean of the two directed mean nearest-neighbour "
+                   f"distances, {cfg.points} surface samples per mesh (seed {cfg.seed}), reported ×{s:g}"
+                   + (f"; region variants voxel-down-sampled at {cfg.voxel_size}" if cfg.voxel_size else ""),
+        "fscore": f"F-score at tau = {cfg.tau} (unit frame) on the same samples",
+        "clip": f"PrEditor3D supp. eqs. 4–9 ×100 over {cfg.views} orbit views (OpenAI ViT-B/32); voxe_dir = "
+                "Vox-E's raw dot of un-renormalised differences, nada_dir = StyleGAN-NADA's cosine",
+        "images": "PSNR/SSIM over pixels outside the edit region (Edit3D-Bench: SSIM 11×11 Gaussian σ 1.5, "
+                  "zero padding; mean over views)" if region is not None else
+                  "PSNR/SSIM over all pixels (no edit region given)",
+    }
+    inputs = {"original": str(original_mesh_path), "edited": str(edited_mesh_path),
+              "ground_truth": None if ground_truth_mesh_path is None else str(ground_truth_mesh_path),
+              "source": source, "target": target, "edit_word": edit_word, "generic": generic,
+              "config": asdict(cfg)}
+    return {"inputs": inputs, "conventions": conventions, "geometry": geometry, "clip": clip_scores,
+            "images": images, "timings": timings}
+
+
+# ------------------------------------------------------------------ the ground-truth bench
 @dataclass
 class CaseScore:
     case: str
@@ -161,7 +283,7 @@ def score_case(case, merge: str = "average", resolution: int = 128, dilation: in
 
     detector = detector or make_detector(case, regions)
     refs = refs or references(case, seed)
-    original, truth = refs["original"], refs["truth"]
+    original = refs["original"]
     views_e = case.edited_views()
     views_i = render(original, views_e.rig)
     config = EditConfig(resolution=resolution, merge=MergeConfig(merge, dilation, theta), progress=False)
@@ -314,112 +436,3 @@ def bench_command(out: Path, meshes_dir: str | Path | None = None, resolutions: 
                                     clip, config=EvalConfig())
                 s.clip = scored.get("clip")
     return write_report(scores, out, notes=notes)
-
-
-def ablation_table(scores: list[CaseScore]) -> str:
-    """Markdown: per case, Chamfer to the input outside the region for none / copy / average, colour error,
-    and the inside-region Chamfer to the ground truth (output vs doing nothing)."""
-    lines = ["| case | regions | A | merge | CD to input outside (voxels) | CD outside ×10³ | colour err outside | "
-             "CD to GT inside ×10³ | input's CD to GT inside ×10³ | 3D mask IoU |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for s in scores:
-        lines.append(f"| {s.case} | {s.regions} | {s.resolution} | {s.merge} | {s.chamfer_outside_voxels:.3f} | "
-                     f"{s.chamfer_outside_e3:.3f} | {s.colour_error_outside:.4f} | {s.chamfer_inside_gt_e3:.2f} | "
-                     f"{s.chamfer_inside_input_e3:.2f} | {s.mask_iou:.2f} |")
-    means = {}
-    for s in scores:
-        means.setdefault((s.regions, s.resolution, s.merge), []).append(s)
-    lines += ["", "| regions | A | merge | mean CD outside (voxels) | mean CD outside ×10³ | mean colour err | "
-                  "mean CD to GT inside ×10³ | mean input CD to GT inside ×10³ | mean 3D mask IoU |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for (r, a, m), group in means.items():
-        lines.append(f"| {r} | {a} | {m} | {np.mean([g.chamfer_outside_voxels for g in group]):.3f} | "
-                     f"{np.mean([g.chamfer_outside_e3 for g in group]):.3f} | "
-                     f"{np.mean([g.colour_error_outside for g in group]):.4f} | "
-                     f"{np.mean([g.chamfer_inside_gt_e3 for g in group]):.2f} | "
-                     f"{np.mean([g.chamfer_inside_input_e3 for g in group]):.2f} | "
-                     f"{np.mean([g.mask_iou for g in group]):.2f} |")
-    return "\n".join(lines)
-
-
-def clip_table(scores: list[CaseScore]) -> str:
-    """Markdown: the CLIP direction metrics (×100) of the runs that have them."""
-    rows = [s for s in scores if s.clip]
-    if not rows:
-        return "No CLIP metrics (no CLIP weights found)."
-    keys = [k for k in rows[0].clip if isinstance(rows[0].clip[k], (int, float))]
-    lines = ["| case | regions | A | " + " | ".join(keys) + " |", "| --- | --- | --- |" + " --- |" * len(keys)]
-    for s in rows:
-        lines.append(f"| {s.case} | {s.regions} | {s.resolution} | " +
-                     " | ".join(f"{float(s.clip[k]):.2f}" for k in keys) + " |")
-    return "\n".join(lines)
-
-
-def runtime_table(scores: list[CaseScore]) -> str:
-    """Markdown: mean seconds per stage for each resolution."""
-    stages: list[str] = []
-    for s in scores:
-        stages += [k for k in s.seconds if k not in stages]
-    lines = ["| A | " + " | ".join(stages) + " | merge stage (after the edit) |",
-             "| --- |" + " --- |" * (len(stages) + 1)]
-    for a in sorted({s.resolution for s in scores}):
-        group = [s for s in scores if s.resolution == a]
-        cells = [f"{np.mean([g.seconds.get(k, 0.0) for g in group]):.2f}" for k in stages]
-        lines.append(f"| {a} | " + " | ".join(cells) + f" | {np.mean([g.seconds_merge_stage for g in group]):.2f} |")
-    return "\n".join(lines)
-
-
-def write_report(scores: list[CaseScore], out: Path, title: str = "preditor3d bench",
-                 notes: list[str] | None = None) -> dict[str, Path]:
-    """Markdown, JSON, PNG plots and an HTML page into ``out``; returns their paths."""
-    import html
-
-    out.mkdir(parents=True, exist_ok=True)
-    conv = ("Chamfer: mean of the two directed mean exact point-to-surface distances, 20,480 area-uniform "
-            "samples per mesh, unit frame of the input (largest extent 1); 'outside' drops samples within "
-            "dilation + 3 voxels of the true region, 'inside' keeps only those. Colour error: mean |ΔsRGB| "
-            "outside. 3D mask IoU: M_i ∪ M_e against the true region voxelised with a 1-voxel margin.")
-    md = (f"# {title}\n\n{conv}\n\n" + "".join(f"- {n}\n" for n in notes or []) +
-          f"\n## Ablation (merge)\n\n{ablation_table(scores)}\n\n## Runtime (s)\n\n{runtime_table(scores)}\n"
-          f"\n## CLIP direction metrics (×100)\n\n{clip_table(scores)}\n")
-    paths = {"markdown": out / "bench.md", "json": out / "bench.json", "html": out / "index.html"}
-    paths["markdown"].write_text(md)
-    paths["json"].write_text(json.dumps([asdict(s) | {"seconds_merge_stage": s.seconds_merge_stage}
-                                         for s in scores], indent=1))
-    plots = _plots(scores, out)
-    paths.update(plots)
-    imgs = "".join(f"<img src='{p.name}' alt='{html.escape(k)}' style='max-width:100%'>" for k, p in plots.items())
-    paths["html"].write_text(f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}"
-                             f"</title></head><body style='font-family:sans-serif;margin:2em'>"
-                             f"<pre>{html.escape(md)}</pre>{imgs}</body></html>")
-    return paths
-
-
-def _plots(scores: list[CaseScore], out: Path) -> dict[str, Path]:
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:  # plots are optional: the tables say everything
-        return {}
-    paths = {}
-    merges = [m for m in MODES if any(s.merge == m for s in scores)]
-    scores = [s for s in scores if s.regions == scores[0].regions]
-    cases = sorted({(s.case, s.resolution) for s in scores})
-    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(cases)), 4))
-    width = 0.8 / max(len(merges), 1)
-    for j, m in enumerate(merges):
-        vals = [next((s.chamfer_outside_voxels for s in scores if (s.case, s.resolution) == c and s.merge == m),
-                     np.nan) for c in cases]
-        ax.bar(np.arange(len(cases)) + j * width, vals, width, label=m)
-    ax.set_xticks(np.arange(len(cases)) + width * (len(merges) - 1) / 2)
-    ax.set_xticklabels([f"{c}\nA={a}" for c, a in cases], fontsize=7)
-    ax.set_ylabel(f"Chamfer to input outside region (voxels), regions={scores[0].regions}")
-    ax.set_yscale("symlog", linthresh=0.01)
-    ax.legend()
-    fig.tight_layout()
-    paths["plot_ablation"] = out / "ablation.png"
-    fig.savefig(paths["plot_ablation"], dpi=100)
-    plt.close(fig)
-    return paths
