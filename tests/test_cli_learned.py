@@ -70,6 +70,49 @@ def test_edit_with_mvdream_from_prompts_writes_a_glb(scene, tmp_path, capsys):
     assert _digest(mesh) == before
 
 
+def test_edit_passes_guidance_source_and_skip_to_mvdream(scene, tmp_path, monkeypatch, capsys):
+    from preditor3d.edit2d.mvdream.pipeline import MVDreamEditor
+
+    built = []
+    original = MVDreamEditor.from_options.__func__
+
+    def spy(cls, **options):
+        editor = original(cls, **options)
+        built.append(editor.config)
+        return editor
+
+    monkeypatch.setattr(MVDreamEditor, "from_options", classmethod(spy))
+    mesh, root = scene
+    weights = write_diffusers_folder(tmp_path / "mvdream", tiny_components(seed=2))
+    out = tmp_path / "out.glb"
+    rc = main(["edit", str(mesh), "--masks", str(root / "masks"), "--source", "a cartoon alien",
+               "--target", "a cartoon alien with a hat", "--weights", str(weights), "--steps", "3", "--skip", "1",
+               "--guidance-source", "3.5", "--resolution", "64", "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    (cfg,) = built
+    assert (cfg.steps, cfg.skip, cfg.guidance_source, cfg.guidance) == (3, 1, 3.5, 10.0)
+
+
+def test_edit_defaults_are_the_papers_and_skip_must_be_below_steps(scene, tmp_path, capsys):
+    from preditor3d.cli import build_parser
+
+    mesh, root = scene
+    args = build_parser().parse_args(["edit", str(mesh), "--masks", str(root / "masks"), "--source", "a",
+                                      "--target", "b", "--out", str(tmp_path / "x.glb")])
+    assert (args.guidance, args.guidance_source, args.skip, args.steps) == (10.0, 10.0, 0, 41)
+    out = tmp_path / "out.glb"
+    rc = main(["edit", str(mesh), "--masks", str(root / "masks"), "--source", "a cat", "--target", "a dog",
+               "--steps", "3", "--skip", "3", "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "\n" not in err and "--skip must be smaller than --steps (3), got 3" in err
+    assert not out.exists()
+    with pytest.raises(SystemExit) as usage:  # argparse refuses a NaN guidance like its neighbours
+        main(["edit", str(mesh), "--masks", str(root / "masks"), "--source", "a cat", "--target", "a dog",
+              "--guidance-source", "nan", "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert usage.value.code == 2 and "\n" not in err and "--guidance-source" in err
+
+
 def test_edit_with_mvdream_and_missing_weights_is_one_line(scene, tmp_path, capsys):
     mesh, root = scene
     out = tmp_path / "out.glb"

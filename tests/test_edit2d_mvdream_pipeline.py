@@ -149,3 +149,46 @@ def test_input_checks(editor, views):
         MVDreamEditConfig(keep_outside="all")
     with pytest.raises(ValueError, match="same number of words"):
         with_config(editor, p2p="replace").run(views, masks, SRC, "a cat")
+
+
+def test_run_is_prepare_then_steps_then_decode(editor, views):
+    from preditor3d.edit2d.mvdream.p2p import attention_controller
+
+    masks = box_masks(64)
+    ref = editor.run(views, masks, SRC, TGT, seeds=3)
+    state = editor.prepare(views, masks, SRC, TGT, seeds=3)
+    assert state.x.shape == (1, 2, 4, 4, 8, 8) and len(state.schedule) == editor.config.steps
+    with attention_controller(editor.unet, state.controller):
+        for i in range(len(state.schedule)):
+            editor.step(state, i)
+    out = editor.decode(state)
+    assert np.array_equal(out.latents, ref.latents) and np.array_equal(out.rgb, ref.rgb)
+
+
+def test_fused_edit_with_the_references_zeroed_last_noise(editor, views):
+    """zero_last_noise: the source branch ends at μ of the last step (not x₀), exactly as the stand-alone
+    inversion with that option, and the fused edit still equals inversion-then-sampling."""
+    ref = with_config(editor, p2p="none", feature_blend=False, zero_last_noise=True)
+    full = np.ones((4, 64, 64), dtype=bool)
+    fused = ref.run(views, full, SRC, TGT, seeds=9)
+    inv = ref.invert(views, SRC, seed=9)
+    assert not inv.zs[-1].any()
+    np.testing.assert_allclose(fused.source_latents[0], inv.trajectory[-1].numpy(), atol=1e-5)
+    assert np.abs(fused.source_latents[0] - fused.input_latents).max() > 1e-4  # no longer lands on x₀
+    np.testing.assert_allclose(fused.latents[0, 0], ref.sample(inv, views, TGT).numpy(), atol=1e-4)
+
+
+def test_skip_and_source_guidance_reach_the_fused_loop(editor, views):
+    """skip: the edit starts at t_{skip+1} of the same DDIM sub-schedule; the fused loop equals inversion then
+    sampling on that tail, with the source guided by guidance_source and the target by guidance."""
+    cfg = dict(p2p="none", feature_blend=False, steps=4, skip=2, guidance_source=3.5, guidance=7.0)
+    ed = with_config(editor, **cfg)
+    sched = ed.schedule()
+    assert sched.timesteps == with_config(editor, steps=4).schedule().timesteps[2:]
+    full = np.ones((4, 64, 64), dtype=bool)
+    fused = ed.run(views, full, SRC, TGT, seeds=4)
+    inv = ed.invert(views, SRC, seed=4)
+    np.testing.assert_allclose(fused.source_latents[0], fused.input_latents, atol=1e-5)
+    np.testing.assert_allclose(fused.latents[0, 0], ed.sample(inv, views, TGT, guidance=7.0).numpy(), atol=1e-4)
+    other = with_config(ed, guidance_source=10.0).run(views, full, SRC, TGT, seeds=4)
+    assert not np.allclose(other.latents, fused.latents)  # the source guidance changes the noise maps z_t

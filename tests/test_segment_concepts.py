@@ -149,3 +149,21 @@ def test_random_prompt_pairs_never_fail_and_stay_consistent():
         assert c.source_concept == grounding_text(c.removed) and c.target_concept == grounding_text(c.added)
         if s == t:
             assert c.kind == "none" and c.generic_prompt == " ".join(tokenize(s)).replace(" ,", ",").replace(" .", ".")
+
+
+# The CLIP_diff texts (F_TW, F_TG) come from the same differ as the grounded concepts.
+@pytest.mark.parametrize("source,target,edited,generic", [
+    ("a pink monster", "a pink monster with sunglasses", ("sunglasses",), "a pink monster with object"),  # insertion
+    ("a sofa with a red pillow", "a sofa with no pillow", ("pillow",), "a sofa with object"),  # deletion, "no X"
+    ("a cat with a hat", "a cat without a hat", ("hat",), "a cat with object"),               # deletion, "without X"
+    ("a sofa with a red pillow", "a sofa", ("red pillow",), "a sofa with object"),            # deletion, unnamed
+    ("a chicken riding a car", "a cat riding a car", ("cat",), "object riding a car"),        # swap
+    ("a chicken wearing a hat", "a cat wearing sunglasses", ("cat", "sunglasses"), "object wearing object"),
+])
+def test_edited_phrases_for_the_clip_metrics(source, target, edited, generic):
+    c = changing_concepts(source, target)
+    assert c.edited == edited and c.edit_text == " and ".join(edited) and c.generic_prompt == generic
+    # Every edited phrase is named by the target, or (a deletion the target does not name) by the source.
+    t_words, s_words = set(tokenize(target)), set(tokenize(source))
+    for phrase, change in zip(c.edited, c.changes):
+        assert set(phrase.split()) <= (t_words if change.added or set(phrase.split()) <= t_words else s_words)

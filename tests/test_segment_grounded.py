@@ -50,20 +50,27 @@ def _dino():
 
 def _sam_config(video: bool = False):
     # Config traps: backbone_feature_sizes match the 64² input (strides 4, 8, 16); the global-attention
-    # block (index 3) is the second block of stage 3, not the first block of a pooled stage.
+    # block (index 3) is the second block of stage 3, not the first block of a pooled stage. The video model's
+    # memory attention reads 64-channel memories (hard-coded) and splits object pointers into chunks of that
+    # width, so its hidden width must be a multiple of 64 larger than 64: 128 throughout.
     backbone = transformers.Sam2HieraDetConfig(
         hidden_size=8, num_attention_heads=1, image_size=[MODEL, MODEL], blocks_per_stage=[1, 1, 2, 1],
         embed_dim_per_stage=[8, 16, 32, 64], num_attention_heads_per_stage=[1, 1, 1, 1],
         window_size_per_stage=[4, 4, 2, 2], global_attention_blocks=[3],
         window_positional_embedding_background_size=[2, 2])
     vision = transformers.Sam2VisionConfig(backbone_config=backbone, backbone_channel_list=[64, 32, 16, 8],
-                                           backbone_feature_sizes=[[16, 16], [8, 8], [4, 4]], fpn_hidden_size=32)
-    prompt = transformers.Sam2PromptEncoderConfig(hidden_size=32, image_size=MODEL, patch_size=16,
+                                           backbone_feature_sizes=[[16, 16], [8, 8], [4, 4]], fpn_hidden_size=128)
+    prompt = transformers.Sam2PromptEncoderConfig(hidden_size=128, image_size=MODEL, patch_size=16,
                                                   mask_input_channels=4)
-    decoder = transformers.Sam2MaskDecoderConfig(hidden_size=32, mlp_dim=64, num_hidden_layers=2,
+    decoder = transformers.Sam2MaskDecoderConfig(hidden_size=128, mlp_dim=64, num_hidden_layers=2,
                                                  num_attention_heads=2, iou_head_hidden_dim=32)
-    cls = transformers.Sam2VideoConfig if video else transformers.Sam2Config
-    return cls(vision_config=vision, prompt_encoder_config=prompt, mask_decoder_config=decoder)
+    if not video:
+        return transformers.Sam2Config(vision_config=vision, prompt_encoder_config=prompt, mask_decoder_config=decoder)
+    return transformers.Sam2VideoConfig(
+        vision_config=vision, prompt_encoder_config=prompt, mask_decoder_config=decoder, image_size=MODEL,
+        memory_attention_hidden_size=128, memory_attention_num_layers=1, memory_attention_feed_forward_hidden_size=64,
+        memory_attention_rope_feat_sizes=[4, 4], memory_encoder_hidden_size=128, memory_encoder_output_channels=64,
+        mask_downsampler_embed_dim=128, memory_fuser_embed_dim=128, memory_fuser_intermediate_dim=64)
 
 
 @pytest.fixture(scope="module")
@@ -211,6 +218,118 @@ def test_box_threshold_filters_detections(parts, views):
     np.testing.assert_allclose(np.sort(high[0].scores), np.sort(scores[0].scores[scores[0].scores > cut]))
 
 
+# ---------------------------------------------------------------------------------------------- tracking
+@pytest.fixture(scope="module")
+def tracker(parts):
+    """A tiny random SAM 2 video model whose object-score head says "present", so that a tracked view's mask
+    is the memory-conditioned decoder's (random) mask rather than SAM 2's "no object" fill."""
+    torch.manual_seed(3)
+    video = transformers.Sam2VideoModel(_sam_config(video=True)).eval()
+    with torch.no_grad():
+        video.mask_decoder.pred_obj_score_head.layers[-1].bias.fill_(20.0)
+    return video
+
+
+BOXES = [np.array([[8, 8, 40, 40]], np.float32), np.array([[4, 10, 30, 44]], np.float32),
+         np.array([[12, 2, 46, 30]], np.float32), np.zeros((0, 4), np.float32)]  # view 3: Grounding DINO finds none
+
+
+def _fixed_boxes(monkeypatch, det, boxes=BOXES):
+    monkeypatch.setattr(det, "ground", lambda rgb, concept: [Detections(b, np.ones(len(b), np.float32))
+                                                             for b in boxes])
+
+
+def _spy_tracker(monkeypatch, det):
+    calls = []
+    forward = det.tracker.forward
+
+    def spy(*args, **kwargs):
+        session = kwargs["inference_session"] if "inference_session" in kwargs else args[0]
+        frame = kwargs["frame_idx"]
+        prompt = session.mask_inputs_per_obj[0].get(frame) if 0 in session.obj_with_new_inputs else None
+        out = forward(*args, **kwargs)
+        calls.append((frame, None if prompt is None else prompt.clone(), out.pred_masks.clone()))
+        return out
+
+    monkeypatch.setattr(det.tracker, "forward", spy)
+    return calls
+
+
+def test_a_view_without_a_box_gets_the_region_sam2_tracks_into_it(parts, tracker, views, monkeypatch):
+    dino, processor, sam = parts
+    det = GroundedDetector(dino, processor, sam, GroundedConfig(min_overlap=0.0), tracker=tracker)
+    plain = GroundedDetector(dino, processor, sam, GroundedConfig(min_overlap=0.0))
+    _fixed_boxes(monkeypatch, det)
+    _fixed_boxes(monkeypatch, plain)
+    calls = _spy_tracker(monkeypatch, det)
+    masks = np.ones((4, SIZE, SIZE), bool)
+    out = det.regions(views, "cat.", masks, "original")
+    ref = plain.regions(views, "cat.", masks)
+    # Views with boxes keep their own SAM 2 masks; without tracking view 3 would be empty.
+    np.testing.assert_array_equal(out[:3], ref[:3])
+    assert ref[:3].any() and not ref[3].any()
+    # The tracker saw views 0-2 as conditioning frames prompted with exactly those masks (at its input size)...
+    prompted = [(f, p) for f, p, _ in calls if p is not None]
+    assert [f for f, _ in prompted] == [0, 1, 2]
+    for f, p in prompted:
+        expect = torch.nn.functional.interpolate(torch.from_numpy(ref[f]).float()[None, None], size=(MODEL, MODEL),
+                                                 mode="bilinear", antialias=True) >= 0.5
+        assert torch.equal(p.bool(), expect)
+    # ... and view 3 as a tracked frame, in rig order after them; its region is that frame's mask, upsampled.
+    tracked = [(f, m) for f, p, m in calls if p is None and f == 3]
+    assert len(tracked) == 1 and [f for f, _, _ in calls].index(3) > 2
+    expect3 = det.upsample_masks(tracked[0][1][:, 0], (SIZE, SIZE)).any(dim=0).numpy()
+    assert expect3.any()
+    np.testing.assert_array_equal(out[3], expect3)
+    assert "track_original" in det.timings
+
+
+def test_the_tracked_region_comes_from_the_other_views_memory(parts, tracker, views, monkeypatch):
+    """Same view 3, other prompts on views 0-2: the tracked logits change, so view 3's region is carried from
+    the other views (SAM 2's memory), not segmented on its own."""
+    dino, processor, sam = parts
+    det = GroundedDetector(dino, processor, sam, GroundedConfig(min_overlap=0.0), tracker=tracker)
+    a = np.zeros((4, SIZE, SIZE), bool)
+    a[:3, 5:30, 5:30] = True
+    b = np.zeros((4, SIZE, SIZE), bool)
+    b[:3, 20:46, 18:44] = True
+    logits = []
+    for prompts in (a, b):
+        calls = _spy_tracker(monkeypatch, det)
+        det.track(views.rgb, prompts, [0, 1, 2])
+        logits.append(next(m for f, p, m in calls if f == 3 and p is None))
+        monkeypatch.undo()
+    assert not torch.allclose(logits[0], logits[1])
+    # The prompted views are returned as given; a prompt on view 2 only is propagated backwards to 0 and 1.
+    out = det.track(views.rgb, a, [2])
+    np.testing.assert_array_equal(out[2], a[2])
+    assert out[:2].any()
+
+
+def test_tracking_respects_the_user_masks_and_the_switch(parts, tracker, views, monkeypatch):
+    dino, processor, sam = parts
+    masks = np.ones((4, SIZE, SIZE), bool)
+    masks[3] = False  # the user says nothing changes in view 3: never tracked into
+    det = GroundedDetector(dino, processor, sam, GroundedConfig(min_overlap=0.0), tracker=tracker)
+    _fixed_boxes(monkeypatch, det)
+    calls = _spy_tracker(monkeypatch, det)
+    assert not det.regions(views, "cat.", masks)[3].any() and not calls
+    off = GroundedDetector(dino, processor, sam, GroundedConfig(min_overlap=0.0, track=False), tracker=tracker)
+    _fixed_boxes(monkeypatch, off)
+    assert not off.regions(views, "cat.", np.ones((4, SIZE, SIZE), bool))[3].any()
+    # A tracked region must overlap the view's user mask like a box must: a one-pixel mask it misses drops it.
+    strict = GroundedDetector(dino, processor, sam, GroundedConfig(min_overlap=1.0), tracker=tracker)
+    _fixed_boxes(monkeypatch, strict, [np.array([[0, 0, SIZE, SIZE]], np.float32)] * 3 + [BOXES[3]])
+    full = np.ones((4, SIZE, SIZE), bool)
+    free = strict.regions(views, "cat.", full)
+    tiny = full.copy()
+    tiny[3] = False
+    miss = np.argwhere(~free[3])
+    assert free[3].any() and len(miss)  # the tracked region covers part of view 3, not all of it
+    tiny[3, miss[0][0], miss[0][1]] = True  # view 3's user mask: one pixel the tracked region does not cover
+    assert not strict.regions(views, "cat.", tiny)[3].any()
+
+
 # ---------------------------------------------------------------------------------------------- automatic masks
 def test_auto_masks_grow_and_shrink_with_dilation(parts, views):
     det = _detector(parts, box_threshold=0.0)
@@ -305,6 +424,13 @@ def test_from_options_loads_local_checkpoints(checkpoints, views, monkeypatch):
     det = GroundedDetector.from_options(weights_dino=str(checkpoints / "dino"), weights_sam=str(checkpoints / "sam"),
                                         box_threshold=0.0, min_overlap=0.0)
     assert det.config.box_threshold == 0.0 and det.sam_input_size == (MODEL, MODEL)
+    # A sam2_video checkpoint (facebook/sam2.1-*) also gives the tracker, with the same image weights.
+    assert isinstance(det.tracker, transformers.Sam2VideoModel)
+    for name, tensor in det.sam.state_dict().items():
+        assert torch.equal(tensor, det.tracker.state_dict()[name]), name
+    untracked = GroundedDetector.from_options(weights_dino=str(checkpoints / "dino"),
+                                              weights_sam=str(checkpoints / "sam"), track=False)
+    assert untracked.tracker is None
     torch.testing.assert_close(det.sam_mean.flatten(), torch.full((3,), 0.5))
     r = det.detect(views, views, np.ones((4, SIZE, SIZE), bool), "a chicken riding a car", "a cat riding a car")
     assert r.original.shape == (4, SIZE, SIZE)

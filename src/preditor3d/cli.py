@@ -157,6 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="weight of the original in the seam (θ, 0 to 1)")
     e.add_argument("--no-keep-original", action="store_true", help="decode the whole object from the grid "
                    "instead of keeping your original triangles where nothing changed")
+    e.add_argument("--no-cache", action="store_true", help="compute the original's field afresh and store "
+                   "nothing (it is otherwise cached in $PREDITOR3D_CACHE, else $XDG_CACHE_HOME/preditor3d)")
     e.add_argument("--json", action="store_true", help="print a JSON summary with per-stage seconds")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -400,7 +402,8 @@ def _cmd_edit(args) -> int:
                                 skip=args.skip)
     config = EditConfig(resolution=args.resolution or _default_resolution(),
                         merge=MergeConfig(mode=args.merge, dilation=args.dilation, theta=args.theta),
-                        keep_original=not args.no_keep_original, progress=_progress(args))
+                        keep_original=not args.no_keep_original, progress=_progress(args),
+                        cache=not args.no_cache)
     result = run_edit(asset, np.asarray(masks), editor, detector, config=config, source=args.source or "",
                       target=args.target or "", original_views=views)
     with stage:

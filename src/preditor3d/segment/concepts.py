@@ -10,7 +10,8 @@ structure, with no model and no dictionary download:
 * **deletion** — ``"a sofa with a red pillow" → "a sofa with no pillow"``: red pillow →.
   Negated phrases (``no X``, ``with no X``, ``without X``, ``not wearing X``) mark X as absent from
   that prompt before the alignment, so ``"a sofa with no pillow" → "a sofa with a red pillow"`` is an
-  insertion of "red pillow".
+  insertion of "red pillow". The CLIP metrics' edited phrase F_TW of a deletion is the target's own word
+  for it when it has one ("pillow" here), see :attr:`ConceptChange.edited`.
 * **attribute changes** — ``"a happy ginger cat" → "a sad ginger cat"``: the changed modifier is
   extended to the noun it modifies (happy ginger cat → sad ginger cat), so the detector grounds an
   object rather than an adjective. Likewise ``"a monster" → "a pink monster"`` is monster → pink monster.
@@ -20,7 +21,9 @@ structure, with no model and no dictionary download:
 Words are split into *content* words (nouns, adjectives, noun modifiers) and *boundary* words
 (determiners, prepositions, conjunctions, pronouns, auxiliaries, negations, relation verbs such as
 "riding", "holding", "wearing"); a concept is a run of content words. The heuristics are documented
-where they are applied; ``tests/test_segment_concepts.py`` pins them on real prompt pairs.
+where they are applied; ``tests/test_segment_concepts.py`` pins them on real prompt pairs. This is the one
+prompt differ of the project: it feeds Grounding DINO (``segment.grounded``) and the CLIP_diff texts F_TW /
+F_TG of the evaluation (``evaluate.clip.edit_phrases``).
 """
 
 from __future__ import annotations
@@ -85,7 +88,10 @@ class ConceptChange:
     source_concept / target_concept: ``removed`` / ``added`` as Grounding DINO text — lower-case
     phrases each ending with a dot (``"cat. tail."``); ``""`` when there is nothing.
     generic_prompt: the prompt with each edited word or phrase replaced by ``"object"`` (the
-    CLIP_diff-noedit text of the paper's evaluation), e.g. ``"object riding a car"``.
+    CLIP_diff-noedit text F_TG of the paper's evaluation), e.g. ``"object riding a car"``.
+    edited: the edited words or phrases as the *target* prompt names them (F_TW's, CLIP_diff-edit): what
+    comes, and for what goes away the X of the target's own "no X" / "without X" when it names it
+    (``"a sofa with a red pillow" → "a sofa with no pillow"``: ``("pillow",)``), else the removed phrase.
     kind: ``swap``/``insertion``/``deletion`` for a single change, ``multi`` for several, ``none``.
     changes: the individual units, in prompt order.
     """
@@ -99,6 +105,12 @@ class ConceptChange:
     generic_prompt: str
     kind: Kind
     changes: tuple[Change, ...]
+    edited: tuple[str, ...] = ()
+
+    @property
+    def edit_text(self) -> str:
+        """F_TW's text: the edited phrases joined with " and " (``"cat"``, ``"cat and tail"``); "" if none."""
+        return " and ".join(self.edited)
 
 
 def grounding_text(phrases: str | tuple[str, ...] | list[str]) -> str:
@@ -299,12 +311,17 @@ def changing_concepts(source: str, target: str) -> ConceptChange:
 
     removed = tuple(dict.fromkeys(c.removed for c in changes if c.removed))
     added = tuple(dict.fromkeys(c.added for c in changes if c.added))
+    # F_TW: what comes; for what goes away, the target's own words for it ("no pillow" → "pillow").
+    t_neg_named = {_singular(t_all[b - 1]): _text(t_all, (a, b)) for a, b in t_neg}
+    edited = tuple(dict.fromkeys(
+        c.added if c.added else t_neg_named.get(_singular(c.removed.split()[-1]), c.removed)  # type: ignore[union-attr]
+        for c in changes))
     kind: Kind = "none" if not changes else (changes[0].kind if len(changes) == 1 else "multi")
     return ConceptChange(
         source=source, target=target, removed=removed, added=added,
         source_concept=grounding_text(removed), target_concept=grounding_text(added),
         generic_prompt=_generic(s_all, t_all, raw_removed, raw_added),
-        kind=kind, changes=tuple(changes))
+        kind=kind, changes=tuple(changes), edited=edited)
 
 
 def _generic(s_all: list[str], t_all: list[str], raw_removed: list[tuple[int, int]],

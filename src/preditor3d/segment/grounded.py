@@ -1,9 +1,18 @@
-"""``grounded`` region backend: Grounding DINO boxes inside the user masks, then SAM 2 per view (§3.2).
+"""``grounded`` region backend: Grounding DINO boxes inside the user masks, SAM 2 per view, SAM 2 tracking (§3.2).
 
 PrEditor3D finds the intended editing regions by grounding the *changing concept* (eq. 2,
 ``bbox_x ← Grounding(x, M_user, y_i, y_e)``) and segmenting it (``SAM(x, bbox_x)``), on both the original
 views x_i (the concept that goes away) and the edited views x_e (the concept that comes). Following
-the supplementary, SAM 2 is constrained by each frame's own boxes separately.
+the supplementary, SAM 2 is constrained by each frame's own boxes separately; and, as the paper says, it
+"segments and tracks": a view in which Grounding DINO finds no box (the concept is small or seen edge-on
+there) still gets its region from SAM 2's **video** model, which treats the 4 views in rig order as the
+frames of a video, takes the regions of the views that have boxes as mask prompts (conditioning frames, as
+Grounded-SAM-2's tracking demo registers its first frame's masks) and propagates them through its memory
+bank to the others (forward from the first prompted view, then backward). A tracked region is kept where
+the view's user mask allows a box (the same ``min_overlap`` rule); views with an empty user mask are never
+tracked into. Geometric carry-over through cameras and depth was the alternative; SAM 2's own tracker was
+chosen because transformers ships it (``Sam2VideoModel``, same checkpoint), it runs on the tiny random
+models offline, and it is what the paper names — it also needs no depth, so it works on edited views too.
 
 * Grounding DINO (``IDEA-Research/grounding-dino-tiny``) through transformers'
   ``GroundingDinoForObjectDetection``; its processor (the PIL/numpy one works without torchvision)
@@ -13,6 +22,11 @@ the supplementary, SAM 2 is constrained by each frame's own boxes separately.
   resize to the model's square input, scale to [0,1], normalise with the checkpoint's mean/std; box
   corners rescaled to the model's input frame; low-resolution mask logits upsampled bilinearly to the
   view size and thresholded at 0.
+* Tracking: ``Sam2VideoModel`` with a ``Sam2VideoInferenceSession`` built from the same preprocessed frames
+  (the video processor, like the image one, needs torchvision); masks resized to the model's input size
+  and thresholded at 0.5 as ``Sam2VideoProcessor`` does. ``facebook/sam2.1-*`` checkpoints are ``sam2_video``
+  ones: the image model and the tracker both load from them (two copies of the ~39 M weights); a plain
+  ``sam2`` checkpoint has no memory modules, and then views without boxes stay empty.
 
 Without user masks, :meth:`GroundedDetector.auto_masks` grounds a concept on the whole views and dilates
 (or erodes) the result — the granularity trade-off of the supplementary (§6.3).
@@ -128,6 +142,9 @@ class GroundedConfig:
     """Override the concept grounded on the original views (default: from the prompt pair)."""
     target_concept: str | None = None
     """Override the concept grounded on the edited views (default: from the prompt pair)."""
+    track: bool = True
+    """Give views where Grounding DINO finds no box the region SAM 2's video model tracks into them from the
+    views that have one (the paper's "segment and track"); needs a ``sam2_video`` checkpoint."""
 
     def __post_init__(self) -> None:
         for name in ("box_threshold", "text_threshold", "min_overlap"):
@@ -175,6 +192,13 @@ def box_mask_overlap(boxes: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return np.where(denom > 0, inside / np.maximum(denom, 1), 0.0)
 
 
+def mask_overlap(a: np.ndarray, b: np.ndarray) -> float:
+    """|a ∩ b| / min(|a|, |b|) of two (H,W) bool masks (0 when either is empty): :func:`box_mask_overlap`'s
+    rule for a tracked region instead of a box."""
+    denom = min(int(a.sum()), int(b.sum()))
+    return float(np.logical_and(a, b).sum()) / denom if denom else 0.0
+
+
 def dilate_masks(masks: np.ndarray, pixels: int) -> np.ndarray:
     """Grow (``pixels`` > 0) or shrink (< 0) each (H,W) mask of an (N,H,W) stack by a Euclidean disk.
 
@@ -217,12 +241,14 @@ class GroundedDetector:
     Build with :meth:`from_options` for real checkpoints, or pass built models (tests use tiny random
     ones): ``dino`` a ``GroundingDinoForObjectDetection``, ``processor`` a ``GroundingDinoProcessor``
     (tokeniser + image processor + post-processing), ``sam`` a ``Sam2Model``; ``sam_mean``/``sam_std``
-    the normalisation of SAM 2's checkpoint.
+    the normalisation of SAM 2's checkpoint; ``tracker`` a ``Sam2VideoModel`` of the same checkpoint (None:
+    no tracking, views without boxes stay empty).
     """
 
     def __init__(self, dino: Any, processor: Any, sam: Any, config: GroundedConfig | None = None,
                  sam_mean: tuple[float, float, float] = IMAGENET_MEAN,
-                 sam_std: tuple[float, float, float] = IMAGENET_STD, device: "str | torch.device" = "cpu") -> None:
+                 sam_std: tuple[float, float, float] = IMAGENET_STD, device: "str | torch.device" = "cpu",
+                 tracker: Any | None = None) -> None:
         import torch
 
         self.config = config or GroundedConfig()
@@ -230,6 +256,7 @@ class GroundedDetector:
         self.dino = dino.to(self.device).eval()
         self.processor = processor
         self.sam = sam.to(self.device).eval()
+        self.tracker = tracker.to(self.device).eval() if tracker is not None else None
         self.sam_mean = torch.tensor(sam_mean, dtype=torch.float32).view(1, 3, 1, 1)
         self.sam_std = torch.tensor(sam_std, dtype=torch.float32).view(1, 3, 1, 1)
         backbone = sam.config.vision_config.backbone_config
@@ -245,7 +272,8 @@ class GroundedDetector:
     def from_options(cls, weights_dino: str | None = None, weights_sam: str | None = None, device: str = "cpu",
                      box_threshold: float = 0.4, text_threshold: float = 0.3, min_overlap: float = 0.5,
                      clip_to_user_mask: bool = False, batch_size: int = 4, source_concept: str | None = None,
-                     target_concept: str | None = None, dtype: str = "float32") -> "GroundedDetector":
+                     target_concept: str | None = None, dtype: str = "float32",
+                     track: bool = True) -> "GroundedDetector":
         """Load both checkpoints from local folders or the Hugging Face cache (never downloads).
 
         ``weights_dino``/``weights_sam``: folders holding the transformers checkpoints; default: resolved
@@ -254,7 +282,7 @@ class GroundedDetector:
         config = GroundedConfig(box_threshold=box_threshold, text_threshold=text_threshold,
                                 min_overlap=min_overlap, clip_to_user_mask=clip_to_user_mask,
                                 batch_size=batch_size, source_concept=source_concept,
-                                target_concept=target_concept)
+                                target_concept=target_concept, track=track)
         if dtype not in ("float32", "float16", "bfloat16"):
             raise ValueError(f"dtype must be 'float32', 'float16' or 'bfloat16', got {dtype!r}")
         require_device(device)
@@ -283,9 +311,19 @@ class GroundedDetector:
         # facebook/sam2.1-* ship a ``sam2_video`` config; Sam2Model takes its image part unchanged.
         sam = sam_ck.load_pretrained(Sam2Model, "", "SAM 2", weights="model.safetensors", local_files_only=True,
                                      ignore_mismatched_sizes=True)
+        tracker = None
+        sam_type = (sam_ck.json_object("config.json") or {}).get("model_type")
+        if track and sam_type == "sam2_video":  # the same checkpoint's memory modules: SAM 2's tracker
+            try:
+                from transformers import Sam2VideoModel
+            except ImportError as err:  # pragma: no cover
+                raise ImportError("tracking needs transformers >= 4.56 for SAM 2's video model "
+                                  "(pip install 'preditor3d[diffusion]'), or track=False") from err
+            tracker = sam_ck.load_pretrained(Sam2VideoModel, "", "SAM 2's video model", weights="model.safetensors",
+                                             local_files_only=True, ignore_mismatched_sizes=True).to(torch_dtype)
         mean, std = _sam_normalisation(paths["sam"])
         return cls(dino.to(torch_dtype), processor, sam.to(torch_dtype), config,
-                   sam_mean=mean, sam_std=std, device=device)
+                   sam_mean=mean, sam_std=std, device=device, tracker=tracker)
 
     # ------------------------------------------------------------------ the stage
     def detect(self, original: Views, edited: Views, user_masks: np.ndarray,
@@ -323,18 +361,31 @@ class GroundedDetector:
 
     def regions(self, views: Views, concept: str, restrict: np.ndarray | None = None,
                 label: str = "views") -> np.ndarray:
-        """(N,H,W) bool SAM 2 masks of ``concept``, prompted per view by its boxes that overlap ``restrict``."""
+        """(N,H,W) bool SAM 2 masks of ``concept``, prompted per view by its boxes that overlap ``restrict``;
+        views without such a box get the region SAM 2 tracks into them (see the module docstring)."""
         t0 = time.perf_counter()
         dets = self.ground(views.rgb, concept)
         t1 = time.perf_counter()
+        min_overlap = max(self.config.min_overlap, 1e-9)
         if restrict is not None:
-            dets = [d.select(box_mask_overlap(d.boxes, m) >= max(self.config.min_overlap, 1e-9))
-                    for d, m in zip(dets, restrict)]
-        out = self.segment(views.rgb, [d.boxes for d in dets])
+            dets = [d.select(box_mask_overlap(d.boxes, m) >= min_overlap) for d, m in zip(dets, restrict)]
+        boxes = [d.boxes for d in dets]
+        out = self.segment(views.rgb, boxes)
+        t2 = time.perf_counter()
+        if self.tracker is not None and self.config.track:
+            prompted = [k for k in range(len(boxes)) if len(boxes[k]) and out[k].any()]
+            todo = [k for k in range(len(boxes)) if not len(boxes[k])
+                    and (restrict is None or restrict[k].any())]
+            if prompted and todo:
+                tracked = self.track(views.rgb, out, prompted)
+                for k in todo:
+                    if restrict is None or mask_overlap(tracked[k], restrict[k]) >= min_overlap:
+                        out[k] = tracked[k]
+                self.timings[f"track_{label}"] = time.perf_counter() - t2
         if restrict is not None and self.config.clip_to_user_mask:
             out &= restrict
         self.timings[f"ground_{label}"] = t1 - t0
-        self.timings[f"segment_{label}"] = time.perf_counter() - t1
+        self.timings[f"segment_{label}"] = t2 - t1
         return out
 
     def auto_masks(self, views: Views, concept: str, dilation: int = 0) -> np.ndarray:
@@ -440,6 +491,56 @@ class GroundedDetector:
                                   multimask_output=False)
                 masks = self.upsample_masks(result.pred_masks[0, :, 0], (h, w))
                 out[k] = masks.any(dim=0).cpu().numpy()
+        return out
+
+
+    # ------------------------------------------------------------------ SAM 2 tracking
+    def track(self, rgb: np.ndarray, masks: np.ndarray, prompted: list[int]) -> np.ndarray:
+        """(N,H,W) bool: SAM 2's video model run over the N views in rig order as frames, ``masks[k]`` the
+        mask prompt of each view k in ``prompted`` (conditioning frames), propagated forward from the first
+        prompted view and then backward; entries of ``prompted`` views are their own masks."""
+        import torch
+
+        if self.tracker is None:
+            raise ValueError("tracking needs SAM 2's video model (a sam2_video checkpoint)")
+        with torch.no_grad():
+            return self._track(rgb, np.asarray(masks, bool), sorted(set(prompted)))
+
+    def _track(self, rgb: np.ndarray, masks: np.ndarray, prompted: list[int]) -> np.ndarray:
+        import torch
+        import torch.nn.functional as F
+        from transformers import Sam2VideoInferenceSession
+
+        rgb = _check_rgb(rgb)
+        n, h, w, _ = rgb.shape
+        if masks.shape != (n, h, w) or not prompted or not all(0 <= k < n for k in prompted):
+            raise ValueError(f"track needs (N,H,W) = {(n, h, w)} masks and prompted views in [0, {n}), got "
+                             f"{masks.shape} and {prompted}")
+        dtype = next(self.tracker.parameters()).dtype
+        session = Sam2VideoInferenceSession(
+            video=self.sam_pixels(rgb).to(self.device, dtype), video_height=h, video_width=w,
+            inference_device=self.device, inference_state_device=self.device, video_storage_device=self.device,
+            dtype=dtype)
+        obj = session.obj_id_to_idx(0)  # one object: the concept's region
+        size = int(self.tracker.config.image_size)
+        prompts = torch.from_numpy(masks[prompted]).float()[:, None]  # (P,1,H,W)
+        prompts = (F.interpolate(prompts, size=(size, size), mode="bilinear", align_corners=False,
+                                 antialias=True) >= 0.5).float()  # as Sam2VideoProcessor resizes a mask prompt
+        for p, k in enumerate(prompted):  # conditioning frames: the mask is taken as the frame's output
+            session.add_mask_inputs(obj, k, prompts[p:p + 1])
+            session.obj_with_new_inputs = [0]
+            self.tracker(inference_session=session, frame_idx=k)
+        logits: dict[int, torch.Tensor] = {}
+        start = prompted[0]
+        for reverse in (False, True):
+            if reverse and start == 0:
+                break
+            for frame in self.tracker.propagate_in_video_iterator(session, start_frame_idx=start, reverse=reverse):
+                logits.setdefault(int(frame.frame_idx), frame.pred_masks[:, 0])  # (objects, h', w')
+        out = masks.copy()
+        for k, lg in logits.items():
+            if k not in prompted:
+                out[k] = self.upsample_masks(lg, (h, w)).any(dim=0).cpu().numpy()
         return out
 
 

@@ -7,11 +7,12 @@ Two sources are understood:
   whose tensors carry MVDream's own LDM names and load into :class:`~.unet.MultiViewUNet` with
   ``strict=True``; ``vae/`` (diffusers ``AutoencoderKL``), ``text_encoder/`` and ``tokenizer/`` (SD 2.1's
   transformers ``CLIPTextModel``/``CLIPTokenizer``) and ``scheduler/`` (its config: scaled_linear
-  0.00085–0.012, 1000 steps, ε-prediction).
+  0.00085–0.012, 1000 steps, ε-prediction), from which diffusers' ``DDIMScheduler`` is built.
 * the **original checkpoint** ``MVDream/MVDream`` → ``sd-v2.1-base-4view.pt`` (a pickled state dict, read
   with ``torch.load(weights_only=True)``): its UNet tensors are the ``model.diffusion_model.*`` keys. Its VAE
   and OpenCLIP text encoder use LDM/OpenCLIP names that would need converting, so they are taken instead
-  from ``stabilityai/stable-diffusion-2-1-base`` (the same frozen SD 2.1 parts, in diffusers form).
+  from ``stabilityai/stable-diffusion-2-1-base`` (the same frozen SD 2.1 parts, in diffusers form); its
+  noise schedule is :data:`MVDREAM_SCHEDULER_CONFIG` (MVDream's own, not SD 2.1's PNDM config).
 
 Nothing is downloaded: a missing folder or file raises ``MissingWeightsError`` with the repository ids, the
 layout expected and the options that point to a local copy. :func:`preflight` checks everything that can be
@@ -60,6 +61,18 @@ SD21_BASE = WeightsSpec(
     option="base_weights (only with the original MVDream checkpoint)",
 )
 ORIGINAL_PREFIX = "model.diffusion_model."
+#: MVDream's noise schedule as a diffusers ``DDIMScheduler`` config: the diffusers port's
+#: ``scheduler/scheduler_config.json``, and the equivalent of the original checkpoint's ``sd-v2-base.yaml``
+#: (1000 steps, ``linear_start`` 0.00085, ``linear_end`` 0.012 with LDM's "linear" = linear in √β, i.e.
+#: diffusers' "scaled_linear"; LDM's uniform DDIM steps c·k + 1 = "leading" spacing with ``steps_offset`` 1;
+#: ᾱ_prev of the last step ᾱ_0 = ``set_alpha_to_one`` off), used for the ``.pt`` whose SD 2.1 parts carry a
+#: PNDM config. LDM's uniform spacing takes range(0, 1000, 1000 // K), which is K steps only when K divides
+#: 1000 (41 requested steps give 42 there; diffusers gives 41).
+MVDREAM_SCHEDULER_CONFIG = {
+    "_class_name": "DDIMScheduler", "beta_start": 0.00085, "beta_end": 0.012, "beta_schedule": "scaled_linear",
+    "num_train_timesteps": 1000, "steps_offset": 1, "clip_sample": False, "set_alpha_to_one": False,
+    "prediction_type": "epsilon", "timestep_spacing": "leading",
+}
 #: MVDream's UNet context width when its checkpoint has no config (the original ``.pt``).
 DEFAULT_CONTEXT_DIM = 1024
 
@@ -262,7 +275,10 @@ def load_components(weights: str | Path | None = None, base_weights: str | Path 
                                             variant=_variant(parts / "text_encoder", TEXT_ENCODER_FILES))
     with parts_ck.loading("tokenizer", "a CLIPTokenizer"):
         tokenizer = CLIPTokenizer.from_pretrained(str(parts / "tokenizer"))
-    scheduler = parts_ck.json_object("scheduler/scheduler_config.json") or {}
+    if sources["unet"].is_dir():  # the diffusers port: its own DDIM config
+        scheduler = parts_ck.json_object("scheduler/scheduler_config.json") or {}
+    else:  # the original checkpoint: MVDream's schedule, not SD 2.1's PNDM config
+        scheduler = dict(MVDREAM_SCHEDULER_CONFIG)
     with parts_ck.loading("scheduler/scheduler_config.json", "MVDream's noise schedule"):
         NoiseSchedule.from_config(scheduler)
     unet = load_unet(sources["unet"], device=device, dtype=dtype)

@@ -7,8 +7,9 @@ target row the controller edits the attention maps A = softmax(QKᵀ/√d):
   A_tgt ← A_src · W + A_tgt ⊙ β, with a token map W (L_src × L_tgt) and per-target-token weights β:
   word swap (same number of words, P2P's ``AttentionReplace``) maps each source word's tokens to the
   target word's (W of 1s, or 1/n when token counts differ; β = 0); refinement (added words,
-  ``AttentionRefine``) aligns the token sequences globally and takes the source map for aligned tokens
-  (W[m_j, j] = 1) while new tokens keep their own map (β_j = 1).
+  ``AttentionRefine``) aligns the token sequences globally, with ``seq_aligner``'s scores and tie-breaking,
+  and takes the source map for aligned tokens and padding (W[m_j, j] = 1) while new tokens keep their own
+  map (β_j = 1).
 * **self-attention** (``attn1``, MVDream's attention over the tokens of all 4 views), for the first
   ``self_replace``·steps steps and only in layers with at most ``self_max_tokens`` tokens per view:
   A_tgt ← A_src (P2P injects only the coarser layers).
@@ -94,46 +95,71 @@ def replacement_edit(tokenizer: Any, source: str, target: str, length: int) -> T
     return TokenEdit("replace", w, np.zeros(length, dtype=np.float32))
 
 
+#: Prompt-to-Prompt's alignment scores (``seq_aligner.ScoreParams(gap=0, match=1, mismatch=-1)``).
+GAP, MATCH, MISMATCH = 0, 1, -1
+#: Traceback moves, in P2P's order of preference when scores tie: left (a target token left unaligned), up
+#: (a source token dropped), diagonal (aligned).
+_LEFT, _UP, _DIAG = 1, 2, 3
+
+
 def align_tokens(x: Sequence[int], y: Sequence[int]) -> list[int]:
-    """Global (Needleman–Wunsch) alignment of token sequences, match +1, mismatch −1, gap 0 (P2P's scores).
-    Returns for each position of ``y`` the aligned position of ``x`` with the same token, or −1."""
+    """Global (Needleman–Wunsch) alignment of token sequences as P2P's ``seq_aligner.global_align`` scores and
+    traces it back: gap 0, match +1, mismatch −1; at every cell a tie goes to *left* (y's token unaligned),
+    then *up* (x's token skipped), and only a strictly better diagonal aligns. Returns, for each position of
+    ``y``, the aligned position of ``x``, or −1 (P2P's ``mapper_y_to_x``)."""
     n, m = len(x), len(y)
     score = np.zeros((n + 1, m + 1), dtype=np.int64)
-    for i in range(1, n + 1):
+    score[0, :] = np.arange(m + 1) * GAP
+    score[:, 0] = np.arange(n + 1) * GAP
+    move = np.zeros((n + 1, m + 1), dtype=np.int8)
+    move[0, 1:], move[1:, 0] = _LEFT, _UP
+    same = np.asarray(x)[:, None] == np.asarray(y)[None, :] if n and m else np.zeros((n, m), bool)
+    for i in range(1, n + 1):  # the recurrence is sequential along both axes
         for j in range(1, m + 1):
-            diag = score[i - 1, j - 1] + (1 if x[i - 1] == y[j - 1] else -1)
-            score[i, j] = max(diag, score[i - 1, j], score[i, j - 1])
+            left = score[i, j - 1] + GAP
+            up = score[i - 1, j] + GAP
+            diag = score[i - 1, j - 1] + (MATCH if same[i - 1, j - 1] else MISMATCH)
+            best = max(left, up, diag)
+            score[i, j] = best
+            move[i, j] = _LEFT if best == left else (_UP if best == up else _DIAG)
     match = [-1] * m
     i, j = n, m
-    while i > 0 and j > 0:
-        if x[i - 1] == y[j - 1] and score[i, j] == score[i - 1, j - 1] + 1:
-            match[j - 1] = i - 1
+    while i > 0 or j > 0:
+        step = move[i, j]
+        if step == _DIAG:
             i, j = i - 1, j - 1
-        elif score[i, j] == score[i - 1, j]:
-            i -= 1
-        elif score[i, j] == score[i, j - 1]:
+            match[j] = i
+        elif step == _LEFT:
             j -= 1
         else:
-            i, j = i - 1, j - 1
+            i -= 1
     return match
 
 
+def refinement_mapper(x: Sequence[int], y: Sequence[int], length: int) -> tuple[np.ndarray, np.ndarray]:
+    """P2P's ``get_mapper``: (mapper, alphas), each (length,). Target token j < len(y) takes source token
+    ``mapper[j]`` when aligned (alpha 1) and keeps its own map otherwise (alpha 0); positions from len(y) on
+    (padding) take the source's map at the same position (mapper[j] = j, alpha 1)."""
+    x, y = list(x)[:length], list(y)[:length]
+    match = np.asarray(align_tokens(x, y), dtype=np.int64)
+    mapper = np.arange(length, dtype=np.int64)
+    alphas = np.ones(length, dtype=np.float32)
+    mapper[: len(y)] = match
+    alphas[: len(y)] = (match >= 0).astype(np.float32)
+    return mapper, alphas
+
+
 def refinement_edit(tokenizer: Any, source: str, target: str, length: int) -> TokenEdit:
-    """Refinement (words added or changed anywhere): aligned target tokens take the source token's map,
-    new tokens keep their own; padding after the end-of-text token follows the source's padding."""
-    x = list(tokenizer(source).input_ids)[:length]
-    y = list(tokenizer(target).input_ids)[:length]
-    match = align_tokens(x, y)
+    """Refinement (words added or changed anywhere, P2P's ``AttentionRefine``): A_tgt[:, j] ← A_src[:, m_j]
+    for aligned tokens and padding, A_tgt[:, j] kept for new tokens; W[m_j, j] = alpha_j, β_j = 1 − alpha_j."""
+    x = list(tokenizer(source).input_ids)
+    y = list(tokenizer(target).input_ids)
+    mapper, alphas = refinement_mapper(x, y, length)
     w = np.zeros((length, length), dtype=np.float32)
-    keep = np.zeros(length, dtype=np.float32)
-    for j, i in enumerate(match):
-        if i >= 0:
-            w[i, j] = 1.0
-        else:
-            keep[j] = 1.0
-    for j in range(len(y), length):
-        w[min(len(x) + j - len(y), length - 1), j] = 1.0
-    return TokenEdit("refine", w, keep)
+    cols = np.arange(length)
+    aligned = alphas > 0
+    w[mapper[aligned], cols[aligned]] = 1.0
+    return TokenEdit("refine", w, (1.0 - alphas).astype(np.float32))
 
 
 def token_edit(tokenizer: Any, source: str, target: str, mode: P2PMode, length: int) -> TokenEdit | None:

@@ -1,15 +1,19 @@
 """The ``mvdream`` edit backend: MVDream + edit-friendly DDPM inversion + Prompt-to-Prompt + masked blending.
 
-One call edits the 4 views of a rig jointly:
+One call edits the 4 views of a rig jointly. :meth:`MVDreamEditor.run` is three public stages —
+``prepare`` (steps 1–3), ``step`` (step 4, once per denoising step) and ``decode`` (step 5):
 
 1. encode the views with the VAE (x₀, 4×32×32 latents at 256²) and the prompts with the text encoder;
 2. derive MVDream's camera vectors from the views' own rig (``camera.py``);
-3. draw the inversion's independent noisy latents x̃_{t_i} = √ᾱ x₀ + √(1−ᾱ) ε̃_i for each seed;
+3. draw the inversion's independent noisy latents x̃_{t_i} = √ᾱ x₀ + √(1−ᾱ) ε̃_i for each seed (the
+   schedule is diffusers' ``DDIMScheduler`` from the weights' scheduler config, see ``inversion.py``);
 4. one UNet call per step on S seeds × (source + R targets) × (unconditional, prompted) × 4 views:
    - the **source** branch at x̃_{t_i} gives μ_i^src and the inversion's noise map
      z_i = (x̃_{t_{i+1}} − μ_i^src)/σ_i (eq. 7), so the source follows the inversion trajectory exactly and
      inversion and editing share the same UNet calls (41 calls in all, not 2 × 41);
-   - every **target** branch steps with the same z_i: x_e ← μ_i^tgt + σ_i z_i;
+   - every **target** branch steps with the same z_i: x_e ← μ_i^tgt + σ_i z_i (``DDIMScheduler.step`` with
+     η = 1 and ``variance_noise`` = z_i); the source branch uses ``guidance_source`` (paper: 10), the targets
+     ``guidance``; ``skip`` leaves out the noisiest steps;
    - Prompt-to-Prompt edits the targets' attention maps from the source's (``p2p.py``);
    - masked blending (eq. 1) keeps the targets equal to the source outside the user masks, on every
      block's features and on the latents after every step (``blend.py``);
@@ -37,7 +41,7 @@ from ...devices import require_device
 from ...types import Views
 from .blend import BatchLayout, FeatureBlender, latent_masks
 from .camera import rig_camera_embedding
-from .inversion import Inversion, NoiseSchedule, Schedule, draw_noise, invert, posterior_mean, sample
+from .inversion import Inversion, NoiseSchedule, Schedule, draw_noise, invert, noise_map, sample
 from .p2p import P2PController, P2PMode, attention_controller, token_edit
 from .unet import MultiViewUNet
 
@@ -50,13 +54,19 @@ class MVDreamEditConfig:
     """Settings of the MVDream edit; the defaults are the paper's (256², 41 steps, CFG 10)."""
 
     steps: int = 41
-    """Denoising steps of the edit; inversion and sampling share this DDPM sub-schedule."""
+    """Denoising steps of the edit; inversion and sampling share this DDPM sub-schedule (DDIMScheduler's)."""
     skip: int = 0
-    """Noisiest steps to leave out (the edit starts at step ``skip``; fewer changes when larger)."""
+    """Noisiest steps to leave out: inversion and edit start at step ``skip`` (fewer changes when larger).
+    The paper does not say; default 0 (all 41 steps). DDPM_inversion uses 36 of 100 (12 for its P2P variant)."""
     guidance: float = 10.0
-    """Classifier-free guidance scale of the target branches."""
-    guidance_source: float | None = None
-    """Guidance of the source branch (inversion); None uses ``guidance``."""
+    """Classifier-free guidance scale of the target branches (paper: 10)."""
+    guidance_source: float | None = 10.0
+    """Guidance of the source branch, i.e. of the inversion. The paper states one CFG scale, 10, so the
+    default is 10 for both; DDPM_inversion uses 3.5 for the source (and 15 for the target). None follows
+    ``guidance``."""
+    zero_last_noise: bool = False
+    """Zero the last step's noise map z_{t_K} as DDPM_inversion does (its reconstruction then ends at μ
+    instead of x₀). Off by default: the source branch lands exactly on the input's latents."""
     resolution: int = 256
     """Image size the model runs at (views of another size are resized in and out)."""
     num_views: int = 4
@@ -80,6 +90,10 @@ class MVDreamEditConfig:
     """A pixel inside the mask is background (alpha 0) when all its channels exceed 1 − this."""
 
     def __post_init__(self) -> None:
+        for name in ("guidance", "guidance_source"):
+            v = getattr(self, name)
+            if v is not None and not (np.isfinite(v) and v >= 0.0):
+                raise ValueError(f"{name} must be a finite number ≥ 0, got {v}")
         if self.steps < 1:
             raise ValueError(f"steps must be at least 1, got {self.steps}")
         if not 0 <= self.skip < self.steps:
@@ -157,6 +171,38 @@ def resolve_dtype(dtype: str | torch.dtype | None, device: torch.device) -> torc
         return _DTYPES[str(dtype).lower()]
     except KeyError:
         raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {dtype!r}") from None
+
+
+@dataclass(eq=False)
+class EditState:
+    """The edit between :meth:`MVDreamEditor.prepare` and :meth:`MVDreamEditor.decode` (mutable: ``step``
+    advances ``x``). Shapes: S seeds, R targets, N views, latents 4×h×w.
+
+    x (S,1+R,N,4,h,w): current latents of the source (branch 0) and target branches at step i; x0 (N,4,h,w):
+    the input's latents; noise (S,K,N,4,h,w): the inversion's independent ε̃_i (eq. 6); context / camera: per
+    UNet row (see ``blend.BatchLayout``); latent_mask (1,R,N,1,h,w): eq. 1's mask; guidance (1,1+R,1,1,1,1):
+    CFG scale per branch."""
+
+    views: Views
+    masks: np.ndarray
+    targets: tuple[str, ...]
+    seeds: tuple[int, ...]
+    layout: BatchLayout
+    schedule: Schedule
+    x0: torch.Tensor
+    noise: torch.Tensor
+    x: torch.Tensor
+    context: torch.Tensor
+    camera: torch.Tensor
+    blender: FeatureBlender | None
+    latent_mask: torch.Tensor
+    guidance: torch.Tensor
+    controller: P2PController | None
+    return_intermediates: bool
+    timings: dict[str, float]
+    started: float
+    intermediates: list[np.ndarray] = field(default_factory=list)
+    predicted_x0: list[np.ndarray] = field(default_factory=list)
 
 
 class MVDreamEditor:
@@ -274,6 +320,12 @@ class MVDreamEditor:
 
     # -- inversion and plain sampling (what the edit fuses) ------------------------------------------------
 
+    @property
+    def source_guidance(self) -> float:
+        """Guidance of the source branch (``guidance_source``; None follows ``guidance``)."""
+        g = self.config.guidance_source
+        return self.config.guidance if g is None else float(g)
+
     @torch.inference_mode()
     def invert(self, views: Views, source: str, seed: int | None = None) -> Inversion:
         """Edit-friendly DDPM inversion of the views under the source prompt (on its own)."""
@@ -283,8 +335,8 @@ class MVDreamEditor:
         emb = self.encode_prompts(["", source])
         sched = self.schedule()
         noise = draw_noise(tuple(x0.shape), len(sched), cfg.seed if seed is None else seed).to(self.device)
-        g = cfg.guidance if cfg.guidance_source is None else cfg.guidance_source
-        return invert(self._guided_eps(emb[0], emb[1], g, self.camera(views), sched.timesteps), x0, sched, noise)
+        eps_fn = self._guided_eps(emb[0], emb[1], self.source_guidance, self.camera(views), sched.timesteps)
+        return invert(eps_fn, x0, sched, noise, zero_last_noise=cfg.zero_last_noise)
 
     @torch.inference_mode()
     def sample(self, inversion: Inversion, views: Views, prompt: str, guidance: float | None = None) -> torch.Tensor:
@@ -294,7 +346,7 @@ class MVDreamEditor:
         eps_fn = self._guided_eps(emb[0], emb[1], g, self.camera(views), inversion.schedule.timesteps)
         return sample(eps_fn, inversion.trajectory[0], inversion.zs, inversion.schedule)
 
-    # -- the edit ------------------------------------------------------------------------------------------
+    # -- the edit: prepare / step / decode -----------------------------------------------------------------
 
     def edit(self, views: Views, masks: np.ndarray, source: str, target: str) -> Views:
         """The Editor protocol: the 4 edited views (same rig) for user masks (N,H,W) bool and a prompt pair,
@@ -310,7 +362,24 @@ class MVDreamEditor:
         ``masks``: (N,H,W) or (R,N,H,W) bool, one mask set per target region; ``targets``: one prompt per
         region (a single prompt or mask set is broadcast). ``seeds``: one or several inversion seeds.
         ``record_attention`` keeps P2P's attention maps (slow, explicit path; for inspection and tests).
+        The three stages are public: :meth:`prepare`, :meth:`step` (once per step), :meth:`decode`.
         """
+        state = self.prepare(views, masks, source, targets, seeds, return_intermediates, record_attention)
+        t = time.perf_counter()
+        ctrl = state.controller
+        with attention_controller(self.unet, ctrl) if ctrl is not None else contextlib.nullcontext():
+            for i in range(len(state.schedule)):
+                self.step(state, i)
+        self._sync()
+        state.timings["denoise"] = time.perf_counter() - t
+        return self.decode(state)
+
+    @torch.inference_mode()
+    def prepare(self, views: Views, masks: np.ndarray, source: str, targets: str | Sequence[str],
+                seeds: int | Sequence[int] | None = None, return_intermediates: bool = False,
+                record_attention: bool = False) -> "EditState":
+        """Steps 1–3 of the edit: check the inputs, encode views (x₀) and prompts, build the batch's
+        conditioning, masks and P2P controller, and draw the inversion's start x̃_{t_1} (eq. 6)."""
         t_start = time.perf_counter()
         cfg = self.config
         self._check_views(views)
@@ -348,76 +417,75 @@ class MVDreamEditor:
         lat_mask = latent_masks(pix, (h, w))  # (R,N,h,w) bool
         s_i, b_i, g_i, v_i = (a.to(self.device) for a in layout.grid())
         prompt_index = torch.where(g_i == 0, torch.zeros_like(b_i), 1 + b_i)  # ∅ | source | target r
-        context = emb[prompt_index]
-        camera = self.camera(views)[v_i]
         row_masks = torch.ones((layout.rows, h, w), dtype=torch.bool, device=self.device)
         tgt = b_i > 0
         row_masks[tgt] = lat_mask[b_i[tgt] - 1, v_i[tgt]]
         blender = FeatureBlender(row_masks, layout.source_rows().to(self.device)) if cfg.feature_blend else None
-        m_lat = lat_mask[None, :, :, None]  # (1,R,N,1,h,w) for the latent blend
 
         sched = self.schedule()
-        n_steps = len(sched)
-        controller = self._controller(layout, source, targets, n_steps, record_attention)
-        g_src = cfg.guidance if cfg.guidance_source is None else cfg.guidance_source
-        guid = torch.tensor([g_src] + [cfg.guidance] * n_regions, device=self.device).view(1, -1, 1, 1, 1, 1)
+        guid = torch.tensor([self.source_guidance] + [cfg.guidance] * n_regions,
+                            device=self.device).view(1, -1, 1, 1, 1, 1)
 
         # 3. The inversion's independent noise ε̃_i per seed (eq. 6) and the start x̃_{t_1}.
-        noise = torch.stack([draw_noise(tuple(x0.shape), n_steps, s) for s in seed_list]).to(self.device)
-        sqrt_ab = np.sqrt(sched.alpha_bar)
-        sqrt_1mab = np.sqrt(1.0 - sched.alpha_bar)
-        x_src = float(sqrt_ab[0]) * x0[None] + float(sqrt_1mab[0]) * noise[:, 0]  # (S,N,4,h,w)
+        noise = torch.stack([draw_noise(tuple(x0.shape), len(sched), s) for s in seed_list]).to(self.device)
+        x_src = sched.noisy(x0[None], noise[:, 0], 0)  # (S,N,4,h,w)
         x = x_src[:, None].repeat(1, layout.branches, 1, 1, 1, 1)  # (S,1+R,N,4,h,w); targets start at x̃_{t_1}
-        inter: list[np.ndarray] = []
-        pred: list[np.ndarray] = []
+        return EditState(
+            views=views, masks=masks_np, targets=tuple(targets), seeds=tuple(seed_list), layout=layout,
+            schedule=sched, x0=x0, noise=noise, x=x, context=emb[prompt_index], camera=self.camera(views)[v_i],
+            blender=blender, latent_mask=lat_mask[None, :, :, None], guidance=guid,
+            controller=self._controller(layout, source, targets, len(sched), record_attention),
+            return_intermediates=return_intermediates, timings=timings, started=t_start)
 
-        # 4. Fused inversion + edit, one UNet call per step.
-        t = time.perf_counter()
-        ctx_mgr = attention_controller(self.unet, controller) if controller is not None else contextlib.nullcontext()
-        with ctx_mgr:
-            for i in range(n_steps):
-                if controller is not None:
-                    controller.begin_step(i)
-                inp = x[:, :, None].expand(-1, -1, 2, -1, -1, -1, -1).reshape(layout.rows, *x0.shape[1:])
-                ts = torch.full((layout.rows,), sched.timesteps[i], device=self.device, dtype=torch.long)
-                e = self.unet(inp.to(self.dtype), ts, context, camera, n_views, blender).float()
-                e = e.view(layout.seeds, layout.branches, 2, n_views, *x0.shape[1:])
-                eps = e[:, :, 0] + guid * (e[:, :, 1] - e[:, :, 0])  # classifier-free guidance
-                x_t = x
-                mu = posterior_mean(x_t, eps, sched, i)  # μ_i for every branch
-                _, _, sigma = sched.coefficients(i)
-                if i == n_steps - 1:
-                    x_next = x0[None]  # the last step lands on x₀
-                else:  # x̃_{t_{i+1}} of eq. 6
-                    x_next = float(sqrt_ab[i + 1]) * x0[None] + float(sqrt_1mab[i + 1]) * noise[:, i + 1]
-                z = (x_next - mu[:, 0]) / sigma  # eq. 7: the source's noise map z_i
-                x = mu + sigma * z[:, None]  # x_{t_{i+1}} = μ_i + σ_i z_i, source and targets alike
-                x[:, 1:] = torch.where(m_lat, x[:, 1:], x[:, :1])  # eq. 1 on the latents
-                if return_intermediates:
-                    inter.append(x[:, 1:].cpu().numpy())
-                    # x̂₀ = (x_t − √(1−ᾱ_t) ε̂)/√ᾱ_t of the targets at this step
-                    pred.append(((x_t[:, 1:] - float(sqrt_1mab[i]) * eps[:, 1:]) / float(sqrt_ab[i])).cpu().numpy())
-        self._sync()
-        timings["denoise"] = time.perf_counter() - t
+    @torch.inference_mode()
+    def step(self, state: "EditState", i: int) -> None:
+        """Step 4 for step i: one UNet call on every branch, the source's noise map z_t (eq. 7), every
+        branch's DDPM step with that z_t (``DDIMScheduler.step``, η = 1), and eq. 1 on the latents.
+        Updates ``state.x`` in place. Install ``state.controller`` around the loop (see :meth:`run`)."""
+        sched, layout, x0 = state.schedule, state.layout, state.x0
+        n_steps, n_views = len(sched), layout.views
+        if state.controller is not None:
+            state.controller.begin_step(i)
+        x_t = state.x
+        inp = x_t[:, :, None].expand(-1, -1, 2, -1, -1, -1, -1).reshape(layout.rows, *x0.shape[1:])
+        ts = torch.full((layout.rows,), sched.timesteps[i], device=self.device, dtype=torch.long)
+        e = self.unet(inp.to(self.dtype), ts, state.context, state.camera, n_views, state.blender).float()
+        e = e.view(layout.seeds, layout.branches, 2, n_views, *x0.shape[1:])
+        eps = e[:, :, 0] + state.guidance * (e[:, :, 1] - e[:, :, 0])  # classifier-free guidance
+        last = i == n_steps - 1
+        # x̃_{t_{i+1}} of eq. 6 (x₀ after the last step): where the source branch must land.
+        x_next = x0[None] if last else sched.noisy(x0[None], state.noise[:, i + 1], i + 1)
+        mu_src = sched.mean(eps[:, 0], i, x_t[:, 0])  # μ_t of the source branch
+        z = noise_map(x_next, mu_src, sched.sigma(i), last, self.config.zero_last_noise)  # eq. 7: z_t
+        x = sched.step(eps, i, x_t, z[:, None].expand_as(x_t))  # x_{t−1} = μ_t + σ_t z_t, all branches
+        x[:, 1:] = torch.where(state.latent_mask, x[:, 1:], x[:, :1])  # eq. 1 on the latents
+        state.x = x
+        if state.return_intermediates:
+            state.intermediates.append(x[:, 1:].cpu().numpy())
+            state.predicted_x0.append(sched.predicted_x0(eps[:, 1:], i, x_t[:, 1:]).cpu().numpy())
 
-        # 5. Decode and composite.
+    @torch.inference_mode()
+    def decode(self, state: "EditState") -> EditResult:
+        """Step 5: decode the source and target latents and composite them with the input views."""
         t = time.perf_counter()
-        s_n, r_n = layout.seeds, n_regions
+        views, x, x0 = state.views, state.x, state.x0
+        s_n, r_n, n_views = state.layout.seeds, state.layout.targets, views.count
         flat = torch.cat([x[:, 0].reshape(-1, *x0.shape[1:]), x[:, 1:].reshape(-1, *x0.shape[1:])])
         dec = self._to_view_size(self.decode_latents(flat), views.size)
         rec = dec[: s_n * n_views].reshape(s_n, n_views, *dec.shape[1:])
         edited = dec[s_n * n_views:].reshape(s_n, r_n, n_views, *dec.shape[1:])
-        rgb, alpha = self._composite(views, masks_np, edited, rec)
+        rgb, alpha = self._composite(views, state.masks, edited, rec)
+        timings = dict(state.timings)
         timings["decode"] = time.perf_counter() - t
-        timings["total"] = time.perf_counter() - t_start
-
+        timings["total"] = time.perf_counter() - state.started
+        ctrl = state.controller
         return EditResult(
             rgb=rgb, alpha=alpha, decoded=edited, reconstruction=rec,
             latents=x[:, 1:].cpu().numpy(), source_latents=x[:, 0].cpu().numpy(), input_latents=x0.cpu().numpy(),
-            rig=views.rig, seeds=tuple(seed_list), targets=tuple(targets), timings=timings,
-            intermediates=np.stack(inter) if return_intermediates else None,
-            predicted_x0=np.stack(pred) if return_intermediates else None,
-            attention=controller.records if (controller is not None and record_attention) else None,
+            rig=views.rig, seeds=state.seeds, targets=state.targets, timings=timings,
+            intermediates=np.stack(state.intermediates) if state.return_intermediates else None,
+            predicted_x0=np.stack(state.predicted_x0) if state.return_intermediates else None,
+            attention=ctrl.records if (ctrl is not None and ctrl.record) else None,
         )
 
     # -- helpers -------------------------------------------------------------------------------------------

@@ -15,6 +15,7 @@ import torch
 
 from ...cameras import four_view_rig
 from ...types import Views
+from .loading import MVDREAM_SCHEDULER_CONFIG
 from .unet import MultiViewUNet, UNetConfig
 
 TOY_WORDS = ("a", "an", "the", "red", "blue", "green", "cat", "dog", "chicken", "racing", "car", "jeep",
@@ -22,11 +23,7 @@ TOY_WORDS = ("a", "an", "the", "red", "blue", "green", "cat", "dog", "chicken", 
              "truck", "carrying", "clay", "pizza", "house", "forest", "3d", "asset", "tall", "small")
 
 #: MVDream's scheduler config (ashawkey/mvdream-sd2.1-diffusers ``scheduler/scheduler_config.json``).
-MVDREAM_SCHEDULER = {
-    "_class_name": "DDIMScheduler", "beta_start": 0.00085, "beta_end": 0.012, "beta_schedule": "scaled_linear",
-    "num_train_timesteps": 1000, "steps_offset": 1, "clip_sample": False, "set_alpha_to_one": False,
-    "prediction_type": "epsilon",
-}
+MVDREAM_SCHEDULER = dict(MVDREAM_SCHEDULER_CONFIG)
 
 TINY_UNET = UNetConfig(model_channels=16, channel_mult=(1, 2), num_res_blocks=1, attention_resolutions=(1, 2),
                        num_head_channels=8, transformer_depth=1, context_dim=16, camera_dim=16, norm_groups=8)
