@@ -11,7 +11,6 @@ from preditor3d.asset import Part, asset_from_parts
 from preditor3d.cameras import four_view_rig
 from preditor3d.render import render
 from preditor3d.segment import DETECTORS, ChangeDetector, GivenRegions
-from preditor3d.segment.change import check_masks
 from preditor3d.types import Regions2D, Views
 
 
@@ -108,16 +107,6 @@ def test_changed_checks_shapes(original):
         ChangeDetector().detect(original, edited_copy(original), np.ones((3, 96, 96), bool))
     with pytest.raises(ValueError, match="user masks must be"):
         ChangeDetector().detect(original, edited_copy(original), np.ones((4, 64, 64), bool))
-    other = render(asset_from_parts([Part("b", trimesh.creation.box())]), four_view_rig(0.8, 64))
-    with pytest.raises(ValueError, match="edited views"):
-        ChangeDetector().detect(original, other, np.ones((4, 96, 96), bool))
-
-
-def test_check_masks(original):
-    m = check_masks(np.ones((4, 96, 96), np.uint8), original)
-    assert m.dtype == bool and m.all()
-    with pytest.raises(ValueError, match="one per view"):
-        check_masks(np.ones((96, 96), bool), original)
 
 
 def test_given_regions(original):

@@ -93,6 +93,42 @@ class Views:
         """(N,H,W) bool: where the object covers the pixel."""
         return self.alpha > 0.5
 
+    def check_matches(self, other: "Views", what: str = "edited views") -> None:
+        """Refuse ``other`` unless it holds as many views of the same size (the one place this is
+        checked; the cameras themselves are compared where views are read, :func:`viewsio.read_views`)."""
+        if other.alpha.shape != self.alpha.shape:
+            raise ValueError(f"{what} are {other.count} views of {other.size[1]}×{other.size[0]} pixels; the "
+                             f"original views are {self.count} of {self.size[1]}×{self.size[0]}")
+
+
+@dataclass(frozen=True)
+class UserMasks:
+    """Masks over N views, validated once, where a run starts (:meth:`of`): ``data`` (N,H,W) bool, one
+    per view of the views they were painted on. Stages take this value and check nothing again;
+    ``np.asarray`` of it is its data."""
+
+    data: np.ndarray
+
+    @staticmethod
+    def of(masks: "np.ndarray | UserMasks", views: Views, what: str = "user masks", allow_empty: bool = False
+           ) -> "UserMasks":
+        """Validate ``masks`` against ``views`` (one (H,W) mask per view, something painted unless
+        ``allow_empty``); a value that already is :class:`UserMasks` is returned as it is."""
+        if isinstance(masks, UserMasks):
+            return masks
+        m = np.asarray(masks)
+        if m.ndim != 3 or m.shape != views.alpha.shape:
+            raise ValueError(f"{what} must be {views.count} masks of {views.size[0]}×{views.size[1]} "
+                             f"(one per view), got an array of shape {m.shape}")
+        m = m.astype(bool)
+        if not allow_empty and not m.any():
+            raise ValueError(f"all {what} are empty: paint the region to edit")
+        m.setflags(write=False)
+        return UserMasks(m)
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        return self.data if dtype is None else self.data.astype(dtype)
+
 
 @dataclass(frozen=True)
 class Regions2D:

@@ -12,11 +12,11 @@ from typing import Protocol
 import numpy as np
 
 from ..registry import Registry
-from ..types import Views
+from ..types import UserMasks, Views
 
 
 class Editor(Protocol):
-    def edit(self, views: Views, masks: np.ndarray, source: str, target: str) -> Views:
+    def edit(self, views: Views, masks: UserMasks, source: str, target: str) -> Views:
         """Return the 4 edited views (same rig) for user masks (N,H,W) bool and a prompt pair."""
         ...
 
@@ -27,10 +27,8 @@ class ProvidedEditor:
 
     edited: Views
 
-    def edit(self, views: Views, masks: np.ndarray, source: str = "", target: str = "") -> Views:
-        if self.edited.alpha.shape != views.alpha.shape:
-            raise ValueError(f"edited views are {self.edited.alpha.shape} (views, height, width) but the "
-                             f"original views are {views.alpha.shape}")
+    def edit(self, views: Views, masks: UserMasks, source: str = "", target: str = "") -> Views:
+        views.check_matches(self.edited)
         return Views(rgb=self.edited.rgb, alpha=self.edited.alpha, rig=views.rig)
 
 

@@ -13,16 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from ..types import Regions2D, Views
-
-
-def check_masks(masks: np.ndarray, views: Views, what: str = "masks") -> np.ndarray:
-    """Validate (N,H,W) masks against the views; returns them as bool."""
-    masks = np.asarray(masks)
-    if masks.ndim != 3 or masks.shape != views.alpha.shape:
-        raise ValueError(f"{what} must be {views.count} masks of {views.size[0]}×{views.size[1]} "
-                         f"(one per view), got an array of shape {masks.shape}")
-    return masks.astype(bool)
+from ..types import Regions2D, UserMasks, Views
 
 
 @dataclass
@@ -37,11 +28,9 @@ class ChangeDetector:
     min_area: int = 24
     """Connected changed areas smaller than this many pixels are dropped as noise."""
 
-    def changed(self, original: Views, edited: Views, user_masks: np.ndarray) -> np.ndarray:
+    def changed(self, original: Views, edited: Views, user_masks: UserMasks) -> np.ndarray:
         """(N,H,W) bool: pixels inside the user masks whose colour or coverage changed."""
-        m = check_masks(user_masks, original, "user masks")
-        if edited.alpha.shape != original.alpha.shape:
-            raise ValueError(f"edited views {edited.alpha.shape} do not match original views {original.alpha.shape}")
+        m = UserMasks.of(user_masks, original).data
         diff = np.abs(edited.rgb - original.rgb).max(axis=-1)
         diff = np.maximum(diff, np.abs(edited.alpha - original.alpha))
         if self.blur > 0:
@@ -57,7 +46,7 @@ class ChangeDetector:
             ch = keep[labels]
         return ch
 
-    def detect(self, original: Views, edited: Views, user_masks: np.ndarray,
+    def detect(self, original: Views, edited: Views, user_masks: UserMasks,
                source: str | None = None, target: str | None = None) -> Regions2D:
         ch = self.changed(original, edited, user_masks)
         return Regions2D(original=ch & original.silhouette, edited=ch & edited.silhouette)
@@ -79,6 +68,6 @@ class GivenRegions:
 
     def detect(self, original: Views, edited: Views, user_masks: np.ndarray | None = None,
                source: str | None = None, target: str | None = None) -> Regions2D:
-        o = check_masks(self.original, original, "region masks")
-        e = o if self.edited is None else check_masks(self.edited, original, "edited region masks")
+        o = UserMasks.of(self.original, original, "region masks", allow_empty=True).data
+        e = o if self.edited is None else UserMasks.of(self.edited, original, "edited region masks", allow_empty=True).data
         return Regions2D(original=o & original.silhouette, edited=e & edited.silhouette)

@@ -47,7 +47,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..devices import require_device
-from ..types import Regions2D, Views
+from ..types import Regions2D, UserMasks, Views
 from ..weights import Checkpoint, DamagedWeightsError, MissingWeightsError, WeightsSpec, resolve
 from .concepts import ConceptChange, changing_concepts, grounding_text
 
@@ -227,14 +227,6 @@ def _check_views(views: Views, name: str) -> None:
         raise ValueError(f"{name} must be a Views, got {type(views).__name__}")
 
 
-def _check_masks(masks: np.ndarray, views: Views, name: str) -> np.ndarray:
-    masks = np.asarray(masks)
-    if masks.shape != views.alpha.shape:
-        raise ValueError(f"{name} must be {views.count} masks of {views.size[0]}×{views.size[1]} "
-                         f"(one per view), got an array of shape {masks.shape}")
-    return masks.astype(bool)
-
-
 class GroundedDetector:
     """Grounding DINO + SAM 2 region detector (``grounded`` backend of the segment stage).
 
@@ -335,9 +327,7 @@ class GroundedDetector:
         """
         _check_views(original, "original")
         _check_views(edited, "edited")
-        if edited.alpha.shape != original.alpha.shape:
-            raise ValueError(f"edited views {edited.alpha.shape} do not match original views {original.alpha.shape}")
-        masks = _check_masks(user_masks, original, "user masks")
+        masks = UserMasks.of(user_masks, original).data
         change = self.concepts(source, target)
         self.timings = {}
         empty = np.zeros(original.alpha.shape, dtype=bool)

@@ -38,7 +38,7 @@ import torch.nn.functional as F
 
 from ...cameras import Rig
 from ...devices import require_device
-from ...types import Views
+from ...types import UserMasks, Views
 from .blend import BatchLayout, FeatureBlender, latent_masks
 from .camera import rig_camera_embedding
 from .inversion import Inversion, NoiseSchedule, Schedule, draw_noise, invert, noise_map, sample
@@ -348,10 +348,10 @@ class MVDreamEditor:
 
     # -- the edit: prepare / step / decode -----------------------------------------------------------------
 
-    def edit(self, views: Views, masks: np.ndarray, source: str, target: str) -> Views:
-        """The Editor protocol: the 4 edited views (same rig) for user masks (N,H,W) bool and a prompt pair,
-        with the configured seed."""
-        return self.run(views, masks, source, [target]).views(0, 0)
+    def edit(self, views: Views, masks: UserMasks, source: str, target: str) -> Views:
+        """The Editor protocol: the 4 edited views (same rig) for the user masks and a prompt pair, with the
+        configured seed."""
+        return self.run(views, UserMasks.of(masks, views).data, source, [target]).views(0, 0)
 
     @torch.inference_mode()
     def run(self, views: Views, masks: np.ndarray, source: str, targets: str | Sequence[str],
