@@ -99,7 +99,13 @@ def test_edit_defaults_are_the_papers_and_skip_must_be_below_steps(scene, tmp_pa
     mesh, root = scene
     args = build_parser().parse_args(["edit", str(mesh), "--masks", str(root / "masks"), "--source", "a",
                                       "--target", "b", "--out", str(tmp_path / "x.glb")])
-    assert (args.guidance, args.guidance_source, args.skip, args.steps) == (10.0, 10.0, 0, 41)
+    from preditor3d.cli import MVDREAM
+    from preditor3d.edit2d.mvdream.config import MVDreamEditConfig
+    from preditor3d.options import option_values
+
+    mv = option_values(MVDreamEditConfig, args, MVDREAM)
+    assert (mv["guidance"], mv["guidance_source"], mv["skip"], mv["steps"]) == (10.0, 10.0, 0, 41)  # the paper's
+    assert all(v == getattr(MVDreamEditConfig(), k) for k, v in mv.items())  # defaults live in the config
     out = tmp_path / "out.glb"
     rc = main(["edit", str(mesh), "--masks", str(root / "masks"), "--source", "a cat", "--target", "a dog",
                "--steps", "3", "--skip", "3", "--out", str(out)])

@@ -78,8 +78,13 @@ def _nonempty(text: str) -> str:
 _SEED_MAX = 2**32 - 1
 
 
+MVDREAM = "mvdream_"  # argparse dest prefix of the MVDreamEditConfig options
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import limits
+    from .edit2d.mvdream.config import MVDreamEditConfig
+    from .options import Opt, add_options
 
     common = OneLineParser(add_help=False)
     common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
@@ -125,16 +130,11 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--weights", help="folder with the MVDream weights (ashawkey/mvdream-sd2.1-diffusers)")
     src.add_argument("--base-weights", metavar="PATH", help="with the original MVDream .pt checkpoint: folder "
                      "of stabilityai/stable-diffusion-2-1-base for its VAE and text encoder")
-    src.add_argument("--seed", type=_int_range(0, _SEED_MAX), default=0, help="random seed of the diffusion edit")
-    src.add_argument("--steps", type=_int_range(1, limits.MAX_STEPS), default=41,
-                     help="diffusion edit steps (paper: 41)")
-    src.add_argument("--guidance", type=_float_range(0.0, 100.0), default=10.0,
-                     help="classifier-free guidance scale (paper: 10)")
-    src.add_argument("--guidance-source", type=_float_range(0.0, 100.0), default=10.0,
-                     help="guidance of the inversion's source branch (paper: 10, as --guidance; DDPM_inversion: 3.5)")
-    src.add_argument("--skip", type=_int_range(0, limits.MAX_STEPS), default=0,
-                     help="noisiest diffusion steps to leave out, fewer than --steps (default 0; DDPM_inversion "
-                     "skips 36 of 100)")
+    add_options(src, MVDreamEditConfig, [Opt("seed", type=_int_range(0, _SEED_MAX)),
+                                         Opt("steps", type=_int_range(1, limits.MAX_STEPS)),
+                                         Opt("guidance", type=_float_range(0.0, 100.0)),
+                                         Opt("guidance_source", type=_float_range(0.0, 100.0)),
+                                         Opt("skip", type=_int_range(0, limits.MAX_STEPS))], dest_prefix=MVDREAM)
     src.add_argument("--dtype", choices=("float32", "float16", "bfloat16"), default=None,
                      help="precision of the diffusion model (default: float16 on GPU, float32 on CPU)")
     src.add_argument("--device", default="cpu", help="torch device for learned stages: cpu, cuda, cuda:N or mps")
@@ -346,11 +346,15 @@ def _preflight_weights(mvdream: bool, grounded: bool, args) -> None:
 
 
 def _cmd_edit(args) -> int:
+    from .edit2d.mvdream.config import MVDreamEditConfig
+    from .options import option_values
+
     out = Path(args.out)
     if out.suffix.lower() not in MESH_SUFFIXES_OUT:
         raise CliError(f"--out must end in .glb, .obj or .ply, got {out.name!r}")
-    if args.edited_views is None and args.skip >= args.steps:
-        raise CliError(f"--skip must be smaller than --steps ({args.steps}), got {args.skip}")
+    mvdream = option_values(MVDreamEditConfig, args, MVDREAM)
+    if args.edited_views is None and mvdream["skip"] >= mvdream["steps"]:
+        raise CliError(f"--skip must be smaller than --steps ({mvdream['steps']}), got {mvdream['skip']}")
     mesh = _need_file(args.mesh, "mesh file")
     masks_dir = None if args.masks == "auto" else _need_dir(args.masks, "masks folder")
     edited_dir = _need_dir(args.edited_views, "edited views folder")
@@ -396,10 +400,8 @@ def _cmd_edit(args) -> int:
     if edited is not None:
         editor = ProvidedEditor(edited)
     else:
-        editor = EDITORS.create("mvdream", weights=args.weights, device=args.device, seed=args.seed,
-                                steps=args.steps, guidance=args.guidance, dtype=args.dtype,
-                                base_weights=args.base_weights, guidance_source=args.guidance_source,
-                                skip=args.skip)
+        editor = EDITORS.create("mvdream", weights=args.weights, device=args.device, dtype=args.dtype,
+                                base_weights=args.base_weights, **mvdream)
     config = EditConfig(resolution=args.resolution or _default_resolution(),
                         merge=MergeConfig(mode=args.merge, dilation=args.dilation, theta=args.theta),
                         keep_original=not args.no_keep_original, progress=_progress(args),

@@ -97,7 +97,7 @@ def add_options(parser: argparse._ActionsContainer, cls: type, opts: Sequence[Op
     for o in opts:
         o = Opt(o) if isinstance(o, str) else o
         default = default_of(cls, o.field)
-        doc = docs.get(o.field, "").rstrip(".")
+        doc = docs.get(o.field, "").replace("``", "").rstrip(".")
         dest = dest_prefix + o.field
         text = (doc + (f"; {o.extra_help}" if o.extra_help else "")).replace("%", "%%")
         if _is_bool(cls, o.field):
@@ -108,13 +108,18 @@ def add_options(parser: argparse._ActionsContainer, cls: type, opts: Sequence[Op
         choices = _choices(cls, o.field)
         shown = "off" if default is None else default
         kind = o.type or (None if choices else _parser_of(cls, o.field))
-        parser.add_argument(flag, dest=dest, default=default, type=kind, choices=choices, metavar=o.metavar,
+        parser.add_argument(flag, dest=dest, default=default, type=kind, choices=choices,
+                            metavar=o.metavar or (None if choices else o.field.upper()),
                             help=f"{text} (default: {shown})")
+
+
+def option_values(cls: type, args: argparse.Namespace, dest_prefix: str = "") -> dict[str, Any]:
+    """``{field: value}`` for every field of ``cls`` that ``args`` carries (under ``dest_prefix``)."""
+    return {f.name: getattr(args, dest_prefix + f.name) for f in dataclasses.fields(cls)
+            if hasattr(args, dest_prefix + f.name)}
 
 
 def from_args(cls: type, args: argparse.Namespace, dest_prefix: str = "", **overrides: Any) -> Any:
     """The config ``cls`` with every field that ``args`` carries (under ``dest_prefix``), plus
     ``overrides``; other fields keep their defaults."""
-    values = {f.name: getattr(args, dest_prefix + f.name) for f in dataclasses.fields(cls)
-              if hasattr(args, dest_prefix + f.name)}
-    return cls(**(values | overrides))
+    return cls(**(option_values(cls, args, dest_prefix) | overrides))

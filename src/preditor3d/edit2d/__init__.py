@@ -9,7 +9,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol
 
-import numpy as np
 
 from ..registry import Registry
 from ..types import UserMasks, Views

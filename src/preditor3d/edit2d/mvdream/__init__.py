@@ -13,7 +13,7 @@ from __future__ import annotations
 from typing import Any
 
 _EXPORTS = {
-    "MVDreamEditor": "pipeline", "MVDreamEditConfig": "pipeline", "EditResult": "pipeline", "EditState": "pipeline",
+    "MVDreamEditor": "pipeline", "MVDreamEditConfig": "config", "EditResult": "pipeline", "EditState": "pipeline",
     "MultiViewUNet": "unet", "UNetConfig": "unet",
     "camera_embedding": "camera", "rig_camera_embedding": "camera",
 }

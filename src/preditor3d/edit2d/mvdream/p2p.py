@@ -28,16 +28,16 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any, Iterator, Literal, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from .blend import BatchLayout
+from .config import P2PMode
 from .unet import Attention, MultiViewUNet
 
-P2PMode = Literal["auto", "replace", "refine", "none"]
 
 
 # ----------------------------------------------------------------------------------------------------------
