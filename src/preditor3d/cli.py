@@ -84,6 +84,7 @@ MVDREAM = "mvdream_"  # argparse dest prefix of the MVDreamEditConfig options
 def build_parser() -> argparse.ArgumentParser:
     from . import limits
     from .edit2d.mvdream.config import MVDreamEditConfig
+    from .evaluate.config import EvalConfig
     from .options import Opt, add_options
 
     common = OneLineParser(add_help=False)
@@ -179,8 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--truth", metavar="MESH", help="a ground-truth edited mesh to score against as well")
     v.add_argument("--region", metavar="MESH", help="the true edit region as a closed mesh (in the input's "
                    "frame): adds unedited-region and edited-region scores")
-    v.add_argument("--views", type=_int_range(1, limits.MAX_VIEWS), default=70,
-                   help="views on the 360° orbit (paper: 70)")
+    add_options(v, EvalConfig, [Opt("views", type=_int_range(1, limits.MAX_VIEWS), metavar="N")])
     v.add_argument("--clip-weights", metavar="PATH", help="folder with openai/clip-vit-base-patch32")
     v.add_argument("--no-clip", action="store_true", help="skip the CLIP metrics (no weights needed)")
     v.add_argument("--device", default="cpu", help="torch device for CLIP: cpu, cuda, cuda:N or mps")
@@ -270,7 +270,7 @@ def _progress(args) -> bool:
 def _cmd_render(args) -> int:
     from . import limits
     from .cameras import rig_from_spec
-    from .safeio import iter_files, staged_folder
+    from .safeio import staged_folder
 
     mesh = _need_file(args.mesh, "mesh file")
     frame_of = _need_file(args.frame_of, "--frame-of mesh")
@@ -470,12 +470,14 @@ def _cmd_eval(args) -> int:
         frame = load_asset(original).frame
         region_asset = load_asset(region_path, frame=frame)
         region = trimesh.Trimesh(region_asset.vertices, region_asset.faces, process=False)
-    from .evaluate import EvalConfig, score_pair
+    from .evaluate import score_pair
+    from .evaluate.config import EvalConfig
     from .evaluate.report import format_report
+    from .options import from_args
 
     scores = score_pair(original, edited, args.source, args.target, clip, region=region,
                         ground_truth_mesh_path=truth, edit_word=args.edit_word, generic=args.generic,
-                        config=EvalConfig(views=args.views))
+                        config=from_args(EvalConfig, args))
     print(json.dumps(scores, indent=1, default=float) if args.json else format_report(scores))
     return 0
 
@@ -577,11 +579,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.print_help()
             return EXIT_USAGE
         _quiet_loaders(debug)
-        from .asset import MeshError
-        from .limits import LimitError
         from .safeio import check_interrupted
-        from .viewsio import ViewsError
-        from .weights import MissingWeightsError
 
         code = COMMANDS[args.command](args)
         check_interrupted()

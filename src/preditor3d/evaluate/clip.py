@@ -30,6 +30,7 @@ from PIL import Image
 
 from ..devices import require_device
 from ..segment.concepts import changing_concepts  # the prompt differ of an earlier stage (pure Python)
+from .config import CLIP_VIEWS  # noqa: F401 - the paper's N = 70, re-exported
 from ..weights import ENV_VAR, Checkpoint, DamagedWeightsError, MissingWeightsError, WeightsSpec, first_existing, hf_cache_dir, resolve
 
 #: OpenAI CLIP's preprocessing (``clip.load(...)[1]``): resize the shortest side to 224 with bicubic
@@ -37,8 +38,6 @@ from ..weights import ENV_VAR, Checkpoint, DamagedWeightsError, MissingWeightsEr
 CLIP_MEAN = np.array([0.48145466, 0.4578275, 0.40821073], dtype=np.float32)
 CLIP_STD = np.array([0.26862954, 0.26130258, 0.27577711], dtype=np.float32)
 
-#: The paper's views for the CLIP metrics: N = 70 on a 360° orbit.
-CLIP_VIEWS = 70
 #: Scores are reported ×100 (paper, Tab. 3).
 CLIP_SCALE = 100.0
 

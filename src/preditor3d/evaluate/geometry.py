@@ -27,14 +27,11 @@ from scipy.spatial import cKDTree
 
 from ..fields import lattice_samples, nearest_on_mesh
 from ..types import Mask3D
+from .config import CHAMFER_SCALE, EDIT3D_POINTS  # noqa: F401 - the conventions, re-exported
 
 if TYPE_CHECKING:
     from ..asset import Asset
 
-#: The paper's reporting factor for Chamfer distances (Tab. 5: "multiplied by 10³").
-CHAMFER_SCALE = 1e3
-#: Edit3D-Bench's surface samples per mesh.
-EDIT3D_POINTS = 20480
 #: Edit3D-Bench's voxel size for down-sampling the (masked) samples before the Chamfer distance.
 EDIT3D_VOXEL = 0.01
 

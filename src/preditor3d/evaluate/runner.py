@@ -29,14 +29,15 @@ from typing import TYPE_CHECKING, Any, Callable, Iterable
 import numpy as np
 
 from ..asset import Part, asset_from_parts, load_asset
-from ..cameras import DEFAULT_ELEVATION, DEFAULT_SIZE, orbit_rig
+from ..cameras import orbit_rig
 from ..edit2d import ProvidedEditor
 from ..merge import MODES, MergeConfig
 from ..pipeline import EditConfig, run_edit
 from ..render import render
 from ..types import Views
-from .clip import CLIP_VIEWS, edit_phrases
-from .geometry import (CHAMFER_SCALE, EDIT3D_POINTS, Region, SurfaceRef, chamfer, colour_error, fscore,
+from .clip import edit_phrases
+from .config import EvalConfig
+from .geometry import (Region, SurfaceRef, chamfer, colour_error, fscore,
                        region_chamfer, region_contains, restricted_chamfer, sample_surface, surface_samples)
 from .images import masked_psnr, masked_ssim
 from .report import write_report
@@ -45,40 +46,6 @@ if TYPE_CHECKING:  # only for hints: importing them must not pull torch
     from ..asset import Asset
     from ..cameras import Rig
     from .clip import ClipScorer
-
-
-@dataclass(frozen=True)
-class EvalConfig:
-    """Options of :func:`score_pair`."""
-
-    views: int = CLIP_VIEWS
-    """Views on the 360° orbit rendered of each mesh (the paper's N = 70)."""
-    size: int = DEFAULT_SIZE
-    """Render size in pixels (square); CLIP resizes to its 224."""
-    elevation: float = DEFAULT_ELEVATION
-    """Orbit elevation in degrees."""
-    points: int = EDIT3D_POINTS
-    """Surface samples per mesh for Chamfer / F-score (Edit3D-Bench: 20,480)."""
-    seed: int = 0
-    """Seed of the surface sampling (the same for both meshes)."""
-    squared: bool = False
-    """Chamfer on squared distances instead of distances (Edit3D-Bench: unsquared)."""
-    voxel_size: float | None = None
-    """Down-sample region-restricted samples on this voxel size first (Edit3D-Bench: 0.01); None: off."""
-    tau: float = 0.01
-    """F-score threshold in unit-frame units (1% of the original's largest extent)."""
-    chamfer_scale: float = CHAMFER_SCALE
-    """Factor on reported Chamfer distances (the paper's ×10³)."""
-
-    def __post_init__(self) -> None:
-        if self.views < 1:
-            raise ValueError(f"views must be at least 1, got {self.views}")
-        if self.size < 8:
-            raise ValueError(f"size must be at least 8 pixels, got {self.size}")
-        if self.points < 1:
-            raise ValueError(f"points must be at least 1, got {self.points}")
-        if not self.tau > 0:
-            raise ValueError(f"tau must be positive, got {self.tau}")
 
 
 def _hit_points(views: Views) -> tuple[np.ndarray, np.ndarray]:
