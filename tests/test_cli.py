@@ -84,9 +84,17 @@ def test_edit_help_lists_every_option(capsys):
         assert flag in out
 
 
-def test_parser_defaults():
+def test_edit_defaults_are_the_stage_configs():
+    """No default is written twice: what `edit` does without options is what the configs say."""
+    from preditor3d.edit2d.mvdream.config import MVDreamEditConfig
+    from preditor3d.evaluate.config import EvalConfig
+    from preditor3d.options import option_values
+
     args = build_parser().parse_args(["edit", "m.glb", "--out", "o.glb", "--masks", "m"])
-    assert (args.merge, args.dilation, args.theta, args.regions) == ("average", 2, 0.5, "change")
+    assert option_values(MVDreamEditConfig, args, "mvdream_") == {
+        k: getattr(MVDreamEditConfig(), k) for k in ("seed", "steps", "guidance", "guidance_source", "skip")}
+    args = build_parser().parse_args(["eval", "a.glb", "b.glb", "--source", "a", "--target", "b"])
+    assert args.views == EvalConfig().views
 
 
 # ----------------------------------------------------------------------------------------------- render

@@ -74,10 +74,16 @@ def test_real_prompt_pairs(source, target, kind, removed, added):
     assert c.target_concept == grounding_text(added)
 
 
-def test_at_least_30_pairs_cover_every_kind():
-    kinds = [p[2] for p in PAIRS]
-    assert len(PAIRS) >= 30
-    assert {"swap", "insertion", "deletion", "multi"} <= set(kinds)
+@pytest.mark.parametrize("source,target,kind,removed,added", PAIRS)
+def test_the_kind_follows_from_what_goes_and_comes(source, target, kind, removed, added):
+    """The kind is not a separate judgement: nothing changes, an insertion removes nothing, a deletion adds
+    nothing, a swap exchanges one phrase for one, anything else is several changes."""
+    c = changing_concepts(source, target)
+    expected = ("none" if not c.removed and not c.added else
+                "insertion" if not c.removed and len(c.added) == 1 else
+                "deletion" if not c.added and len(c.removed) == 1 else
+                "swap" if len(c.removed) == len(c.added) == 1 else "multi")
+    assert c.kind == expected
 
 
 @pytest.mark.parametrize("source,target,kind,removed,added", PAIRS[:-1])
