@@ -165,28 +165,6 @@ def test_edit_plain_output_and_merge_modes(case, tmp_path, capsys):
 
 
 # ----------------------------------------------------------------------------------------------- errors
-def bad_mesh(folder: Path, kind: str) -> Path:
-    if kind == "corrupt":
-        p = folder / "corrupt.glb"
-        p.write_bytes(b"glTF\x02\x00\x00\x00" + b"\x13garbage" * 40)
-    elif kind == "empty":
-        p = folder / "empty.obj"
-        p.write_text("")
-    elif kind == "nan":
-        p = folder / "nan.obj"
-        p.write_text("v 0 0 0\nv nan 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 3 4\n")
-    elif kind == "points":
-        p = folder / "points.ply"
-        p.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
-                     "property float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n")
-    elif kind == "unsupported":
-        p = folder / "model.fbx"
-        p.write_bytes(b"Kaydara FBX Binary  \x00")
-    else:
-        p = folder / "missing.glb"
-    return p
-
-
 def masks_folder(folder: Path, kind: str) -> Path:
     m = folder / f"masks-{kind}"
     if kind == "missing":
@@ -214,18 +192,6 @@ def expect_error(argv, capsys, out: Path, inputs: Path, match: str):
     assert "Traceback" not in err
     assert not out.exists() and not any(out.parent.glob(f".{out.name}*"))  # nothing written, no partial
     assert digest(inputs) == before  # inputs untouched
-
-
-@pytest.mark.parametrize("kind, match", [("corrupt", "corrupt.glb is truncated"),
-                                         ("empty", "empty.obj is empty (0 bytes)"), ("nan", "NaN"),
-                                         ("points", "holds no triangles"),
-                                         ("unsupported", "unsupported mesh format '.fbx'"),
-                                         ("missing", "mesh file not found")])
-def test_edit_bad_mesh(case, tmp_path, capsys, kind, match):
-    mesh = bad_mesh(tmp_path, kind)
-    out = tmp_path / "out.glb"
-    expect_error(["edit", mesh, "--masks", case["masks"], "--edited-views", case["edited"], "--out", out],
-                 capsys, out, tmp_path, match)
 
 
 @pytest.mark.parametrize("kind, match", [("small", "128×128, expected 256×256"), ("three", "missing view_3.png"),
@@ -281,7 +247,9 @@ def test_render_errors(case, tmp_path, capsys):
     out = tmp_path / "views"
     expect_error(["render", case["mesh"], "--out", out, "--rig", "six"], capsys, out, case["root"],
                  "rig must be 'four' or 'orbit:N'")
-    expect_error(["render", bad_mesh(tmp_path, "corrupt"), "--out", out], capsys, out, tmp_path, "is truncated")
+    corrupt = tmp_path / "corrupt.glb"  # damaged meshes of every kind: test_cli_adversarial.py
+    corrupt.write_bytes(b"glTF\x02\x00\x00\x00" + b"\x13garbage" * 40)
+    expect_error(["render", corrupt, "--out", out], capsys, out, tmp_path, "is truncated")
 
 
 # ----------------------------------------------------------------------------------------------- console script
