@@ -137,3 +137,24 @@ def gltf_validator():
         return json.loads(done.stdout)[0]
 
     return validate
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _private_field_cache(tmp_path_factory):
+    """The field cache lives in a temporary folder for the whole session (set before any other fixture,
+    and inherited by the CLI subprocesses): nothing is written to the user's cache."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("PREDITOR3D_CACHE", str(tmp_path_factory.mktemp("field-cache")))
+        yield
+
+
+def console_script() -> str:
+    """The installed ``preditor3d`` command (beside this Python, or on the PATH); skips without it."""
+    import shutil
+    import sys
+
+    exe = Path(sys.executable).parent / "preditor3d"
+    found = str(exe) if exe.exists() else shutil.which("preditor3d")
+    if found is None:
+        pytest.skip("the preditor3d console script is not installed (pip install -e .)")
+    return found

@@ -6,7 +6,6 @@ import hashlib
 import json
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +13,7 @@ import pytest
 from PIL import Image
 from scipy import ndimage
 
-from conftest import CHARACTER
+from conftest import CHARACTER, console_script
 from preditor3d.asset import load_asset, write_scene
 from preditor3d.cli import build_parser, main
 from preditor3d.pipeline import render_views
@@ -253,14 +252,6 @@ def test_render_errors(case, tmp_path, capsys):
 
 
 # ----------------------------------------------------------------------------------------------- console script
-def console_script() -> str:
-    exe = Path(sys.executable).parent / "preditor3d"
-    found = str(exe) if exe.exists() else shutil.which("preditor3d")
-    if found is None:
-        pytest.skip("the preditor3d console script is not installed (pip install -e .)")
-    return found
-
-
 def test_console_script(case, tmp_path, gltf_validator):
     exe = console_script()
     done = subprocess.run([exe, "--help"], capture_output=True, text=True, timeout=60)

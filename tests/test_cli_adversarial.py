@@ -33,7 +33,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from conftest import COW
+from conftest import COW, console_script
 from preditor3d.cli import main
 from preditor3d.safeio import STAGE_PREFIX, STAGE_SUFFIX
 
@@ -96,14 +96,6 @@ def expect_error(argv, capsys, watch: Path, *matches: str) -> str:
     line = assert_one_line(code, out, err, *matches)
     assert snapshot(watch) == before, "files were added, changed or removed by a failing run"
     return line
-
-
-def console_script() -> str:
-    exe = Path(sys.executable).parent / "preditor3d"
-    found = str(exe) if exe.exists() else shutil.which("preditor3d")
-    if found is None:
-        pytest.skip("the preditor3d console script is not installed (pip install -e .)")
-    return found
 
 
 def quiet_env(tmp: Path) -> dict[str, str]:

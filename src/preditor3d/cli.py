@@ -594,10 +594,19 @@ def main(argv: list[str] | None = None) -> int:
         done = written_outputs()[n_written:]  # a signal during or after the moves: the output is there
         print(f"preditor3d: {name}; " + (f"{done[-1]} had already been written in full" if done
                                          else "nothing was written"), file=sys.stderr)
-        if argv is None:  # the process is ending: further Ctrl-C must not kill it with a traceback
+        code = 143 if signum == signal.SIGTERM else 130
+        if argv is None:  # the console command: end here, with nothing half-finished left to tear down
+            # (the staging folders are gone already). Interpreter shutdown after an interrupt in the middle
+            # of a stage could free extension objects (Embree scenes) in an order that crashes, and a
+            # further Ctrl-C during it would print a traceback.
             for s in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(s, signal.SIG_IGN)
-        return 143 if signum == signal.SIGTERM else 130
+            sys.stdout.flush()
+            sys.stderr.flush()
+            import os
+
+            os._exit(code)
+        return code
     except SystemExit:
         raise
     except BaseException as exc:  # noqa: BLE001 - the one place every error becomes one line
