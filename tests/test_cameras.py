@@ -183,3 +183,31 @@ def test_default_rig_frames_the_unit_cube():
     for cam in four_view_rig(size=64):
         _, _, inside = cam.pixel_index(corners)
         assert inside.all()
+
+
+def test_unproject_inverts_project():
+    from preditor3d.cameras import four_view_rig
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-0.5, 0.5, (200, 3))
+    for cam in four_view_rig(size=64):
+        uv, depth = cam.project(pts)
+        np.testing.assert_allclose(cam.unproject(uv, depth), pts, atol=1e-9)
+        assert np.isnan(cam.unproject(uv[:1], np.array([np.inf]))).all()
+
+
+def test_unproject_depth_gives_the_rendered_surface(hat_assets):
+    """Unprojecting the renderer's depth map lands on the mesh (exactly where the ray hit)."""
+    from conftest import point_mesh_distance
+    from preditor3d.cameras import four_view_rig
+    from preditor3d.render import render
+
+    asset, _ = hat_assets
+    views = render(asset, four_view_rig(asset.radius, 48))
+    for k, cam in enumerate(views.rig):
+        pts = cam.unproject_depth(views.depth[k])
+        hit = np.isfinite(views.depth[k])
+        assert np.isnan(pts[~hit]).all()
+        assert point_mesh_distance(pts[hit], asset.unit_mesh()).max() < 1e-6
+    with pytest.raises(ValueError, match="depth must be"):
+        views.rig[0].unproject_depth(np.zeros((3, 3)))

@@ -138,7 +138,7 @@ def test_decoded_colours_survive_a_glb_round_trip(box_case, tmp_path):
 
 def test_decode_unit_mesh_for_non_gltf_outputs(box_case):
     asset, spec, field = box_case
-    from preditor3d.fields import marching_cubes
+    from preditor3d.extract import marching_cubes
 
     unit = marching_cubes(field)
     glb = decode_unit_mesh(unit, asset, gltf=True)

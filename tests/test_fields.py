@@ -3,14 +3,17 @@ truncation, colour, and mesh → field → marching cubes round trips."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import trimesh
 
 from conftest import CHARACTER, DUCK, coloured, point_mesh_distance, sphere_and_hat
 from preditor3d.asset import Part, asset_from_parts, linear_to_srgb, load_asset
+from preditor3d.extract import marching_cubes
 from preditor3d.fields import (DEFAULT_TRUNC_VOXELS, closest_point_on_triangles, exterior_of, from_mesh,
-                               lattice_samples, marching_cubes, trilinear)
+                               lattice_samples, trilinear)
 from preditor3d.types import Field, GridSpec
 
 HALF = np.array([0.5, 0.3, 0.4])  # box of extent 1 × 0.6 × 0.8: the unit frame is the identity
@@ -531,3 +534,125 @@ def test_face_normals_match_trimesh():
     np.testing.assert_allclose(face_normals(m.vertices, m.faces, chunk=37), m.face_normals, atol=1e-12)
     deg = face_normals(np.zeros((3, 3)), np.array([[0, 1, 2]]))
     np.testing.assert_array_equal(deg, 0)
+
+
+# --------------------------------------------------------------------------------------------------
+# the on-disk cache of Field_i
+# --------------------------------------------------------------------------------------------------
+@pytest.fixture
+def cache_case(hat_assets, tmp_path, monkeypatch):
+    from preditor3d.fields import cache
+
+    monkeypatch.setenv("PREDITOR3D_CACHE", str(tmp_path / "cache"))
+    asset, _ = hat_assets
+    spec = GridSpec.unit(32)
+    return cache, asset, spec, tmp_path / "cache"
+
+
+def _same_field(a: Field, b: Field) -> None:
+    assert a.spec == b.spec and a.trunc == b.trunc
+    assert a.sdf.tobytes() == b.sdf.tobytes() and a.color.tobytes() == b.color.tobytes()
+
+
+def test_band_field_expands_to_from_mesh_and_is_sparse(cache_case):
+    cache, asset, spec, _ = cache_case
+    from preditor3d.fields import band_field
+
+    band = band_field(asset, spec)
+    field = from_mesh(asset, spec)
+    _same_field(band.to_field(), field)
+    # the band holds every voxel whose distance is below trunc, and few others
+    assert np.isin(np.flatnonzero(np.abs(field.sdf) < field.trunc), band.index).all()
+    assert len(band.index) < 0.5 * spec.resolution ** 3
+
+
+def test_cache_miss_then_hit_gives_the_same_field(cache_case):
+    cache, asset, spec, folder = cache_case
+    assert cache.cache_dir() == folder  # $PREDITOR3D_CACHE decides
+    band, hit = cache.cached_band_field(asset, spec)
+    assert not hit and len(list(folder.glob("field-*.npz"))) == 1
+    again, hit = cache.cached_band_field(asset, spec)
+    assert hit
+    _same_field(again.to_field(), from_mesh(asset, spec))
+    assert not list(folder.glob(".field-*"))  # no temporary file left behind
+    # another resolution is another entry
+    cache.cached_band_field(asset, GridSpec.unit(24))
+    assert len(list(folder.glob("field-*.npz"))) == 2
+
+
+def test_cache_folder_defaults_to_xdg(monkeypatch, tmp_path):
+    from preditor3d.fields import cache
+
+    monkeypatch.delenv("PREDITOR3D_CACHE", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cache.cache_dir() == tmp_path / "xdg" / "preditor3d"
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage", "flip", "stale", "shape"])
+def test_a_bad_entry_is_ignored_and_rebuilt(cache_case, damage):
+    cache, asset, spec, folder = cache_case
+    cache.cached_band_field(asset, spec)
+    (path,) = folder.glob("field-*.npz")
+    data = path.read_bytes()
+    if damage == "truncate":
+        path.write_bytes(data[: len(data) // 2])
+    elif damage == "garbage":
+        path.write_bytes(b"not a cache entry")
+    elif damage == "flip":  # one byte of the stored distances changed: the checksum catches it
+        body = bytearray(data)
+        body[len(body) // 2] ^= 0xFF
+        path.write_bytes(bytes(body))
+    else:
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files}
+        meta = json.loads(str(arrays["meta"][()]))
+        if damage == "stale":
+            meta["code"] = "an older version"
+        else:
+            arrays["sdf"] = arrays["sdf"][:-1]
+        arrays["meta"] = np.array(json.dumps(meta))
+        with open(path, "wb") as f:
+            np.savez(f, **arrays)
+    band, hit = cache.cached_band_field(asset, spec)
+    assert not hit
+    _same_field(band.to_field(), from_mesh(asset, spec))
+    assert cache.cached_band_field(asset, spec)[1]  # rebuilt and stored again
+
+
+def test_the_key_follows_the_mesh_and_its_colours(cache_case, hat_assets):
+    cache, asset, spec, _ = cache_case
+    both, _ = sphere_and_hat()
+    recoloured = asset_from_parts([both[0], Part("hat", coloured(both[1].mesh, (10, 200, 10)))], frame=asset.frame)
+    assert cache.field_key(asset, spec) == cache.field_key(asset_from_parts(both, frame=asset.frame), spec)
+    assert cache.field_key(asset, spec) != cache.field_key(recoloured, spec)
+    assert cache.field_key(asset, spec) != cache.field_key(asset, GridSpec.unit(24))
+
+
+def test_an_unwritable_cache_is_skipped(cache_case, tmp_path, monkeypatch):
+    cache, asset, spec, _ = cache_case
+    blocker = tmp_path / "a-file"
+    blocker.write_text("x")
+    monkeypatch.setenv("PREDITOR3D_CACHE", str(blocker / "sub"))  # a folder under a file cannot exist
+    band, hit = cache.cached_band_field(asset, spec)
+    assert not hit
+    _same_field(cache.cached_field(asset, spec), from_mesh(asset, spec))
+    _same_field(cache.cached_field(asset, spec, use_cache=False), from_mesh(asset, spec))
+
+
+def test_run_edit_uses_the_cache_unless_told_not_to(cache_case):
+    from preditor3d.edit2d import ProvidedEditor
+    from preditor3d.pipeline import EditConfig, render_views, run_edit
+
+    cache, asset, spec, folder = cache_case
+    views = render_views(asset, 64)
+    masks = np.zeros(views.alpha.shape, bool)
+    masks[:, 20:30, 20:30] = True
+    run = lambda c: run_edit(asset, masks, ProvidedEditor(views), original_views=views,  # noqa: E731
+                             config=EditConfig(resolution=32, size=64, progress=False, cache=c))
+    run(False)
+    assert not folder.exists() or not list(folder.glob("field-*.npz"))
+    first = run(True)
+    assert len(list(folder.glob("field-*.npz"))) == 1
+    second = run(True)
+    _same_field(first.field_i, second.field_i)
+    _same_field(first.field_i, from_mesh(asset, GridSpec.unit(32)))

@@ -8,9 +8,9 @@ import pytest
 from preditor3d.asset import asset_from_parts
 from preditor3d.cameras import four_view_rig
 from preditor3d.fields import from_mesh
-from preditor3d.lift import lift
+from preditor3d.lift import lift, lift_region
 from preditor3d.render import render
-from preditor3d.types import GridSpec, Mask3D
+from preditor3d.types import GridSpec, Mask3D, Regions2D
 from preditor3d.voxels import project, visibility
 
 from conftest import sphere_and_hat
@@ -38,7 +38,7 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
 def test_lifted_part_mask_matches_the_part(scene):
     asset, rig, views, spec, field, hat_px, hat_field = scene
     h = spec.voxel_size
-    m = lift(field, hat_px, rig, depth=views.depth)
+    m = lift_region(field, hat_px, rig, depth=views.depth)
     assert isinstance(m, Mask3D) and m.spec == spec and m.data.dtype == bool
     # the hat's voxels: the object and its truncation band (sdf < trunc), where the hat is the nearest part
     truth = (field.sdf < field.trunc) & (hat_field.sdf <= field.sdf + 1e-6)
@@ -56,15 +56,15 @@ def test_lifted_part_mask_matches_the_part(scene):
 
 def test_lift_without_depth_uses_the_fields_own(scene):
     _, rig, views, spec, field, hat_px, hat_field = scene
-    with_depth = lift(field, hat_px, rig, depth=views.depth)
-    without = lift(field, hat_px, rig)
+    with_depth = lift_region(field, hat_px, rig, depth=views.depth)
+    without = lift_region(field, hat_px, rig)
     assert iou(with_depth.data, without.data) > 0.95
 
 
 def test_body_region_lifts_to_the_body(scene):
     asset, rig, views, spec, field, hat_px, hat_field = scene
     body_px = views.silhouette & ~hat_px
-    m = lift(field, body_px, rig, depth=views.depth)
+    m = lift_region(field, body_px, rig, depth=views.depth)
     h = spec.voxel_size
     assert not (m.data & (hat_field.sdf < -h)).any()  # the hat's inside is never lifted
     body_truth = (field.sdf < field.trunc) & (hat_field.sdf > field.sdf + 1e-6)
@@ -75,7 +75,7 @@ def test_body_region_lifts_to_the_body(scene):
 
 def test_empty_regions_give_an_empty_mask(scene):
     _, rig, views, spec, field, hat_px, _ = scene
-    m = lift(field, np.zeros_like(hat_px), rig, depth=views.depth)
+    m = lift_region(field, np.zeros_like(hat_px), rig, depth=views.depth)
     assert m.count == 0 and m.data.shape == spec.shape
 
 
@@ -84,14 +84,14 @@ def test_regions_outside_the_object_lift_to_nothing(scene):
     corner = np.zeros_like(views.silhouette)
     corner[:, :6, :6] = True  # image corners, far from the object
     assert not (corner & views.silhouette).any()
-    assert lift(field, corner, rig, depth=views.depth).count == 0
+    assert lift_region(field, corner, rig, depth=views.depth).count == 0
 
 
 @pytest.mark.parametrize("shape", [(3, 128, 128), (4, 64, 64), (4, 128), (4, 128, 127)])
 def test_wrong_shape_is_a_value_error(scene, shape):
     _, rig, views, spec, field, _, _ = scene
     with pytest.raises(ValueError, match="regions must be"):
-        lift(field, np.ones(shape, dtype=bool), rig)
+        lift_region(field, np.ones(shape, dtype=bool), rig)
 
 
 def test_visibility_rule_a_view_that_sees_a_voxel_outside_its_region_excludes_it(scene):
@@ -101,12 +101,12 @@ def test_visibility_rule_a_view_that_sees_a_voxel_outside_its_region_excludes_it
     tol = 2.0 * spec.voxel_size
     regions = hat_px.copy()
     regions[0] = False
-    m = lift(field, regions, rig, depth=views.depth)
+    m = lift_region(field, regions, rig, depth=views.depth)
     idx = np.flatnonzero(m.data)
     assert len(idx) > 100
     vis, _ = visibility(project(spec.flat_centers(idx), rig), views.depth, tol)
     assert not vis[0].any()
-    full = lift(field, hat_px, rig, depth=views.depth)
+    full = lift_region(field, hat_px, rig, depth=views.depth)
     fidx = np.flatnonzero(full.data)
     fvis, _ = visibility(project(spec.flat_centers(fidx), rig), views.depth, tol)
     assert fvis[0].sum() > 50  # those voxels were lifted with view 0's region set
@@ -124,19 +124,19 @@ def test_hidden_voxels_need_the_hull(scene):
     assert core.sum() > 10
     vis, _ = visibility(project(spec.flat_centers(np.flatnonzero(core)), rig), views.depth, 2 * spec.voxel_size)
     assert not vis.any()
-    full = lift(field, hat_px, rig, depth=views.depth)
+    full = lift_region(field, hat_px, rig, depth=views.depth)
     assert full.data[core].all()
     regions = hat_px.copy()
     regions[2] = False
-    partial = lift(field, regions, rig, depth=views.depth)
+    partial = lift_region(field, regions, rig, depth=views.depth)
     assert not partial.data[core].any()
 
 
 def test_lift_is_deterministic_and_leaves_inputs_alone(scene):
     _, rig, views, spec, field, hat_px, _ = scene
     before_sdf, before_px = field.sdf.copy(), hat_px.copy()
-    a = lift(field, hat_px, rig, depth=views.depth)
-    b = lift(field, hat_px, rig, depth=views.depth)
+    a = lift_region(field, hat_px, rig, depth=views.depth)
+    b = lift_region(field, hat_px, rig, depth=views.depth)
     np.testing.assert_array_equal(a.data, b.data)
     np.testing.assert_array_equal(field.sdf, before_sdf)
     np.testing.assert_array_equal(hat_px, before_px)
@@ -167,3 +167,23 @@ def test_lift_geometry_change_adds_the_reconstructions_evidence(scene):
     m_i3, m_e3 = lift_geometry_change(emptied, field, none, hat_px, rig, empty, Mask3D(spec, seed))
     assert m_i3.count == 0 and m_e3.data[hat].all() and m_e3.data[0, 0, 0]
     assert seed.sum() == 1
+
+
+def test_lift_is_one_step_visibility_plus_geometric_evidence(scene):
+    """lift() = lift_region on each field, then lift_geometry_change; on an unchanged field only the first."""
+    asset, rig, views, spec, field, hat_px, hat_field = scene
+    none = np.zeros_like(hat_px)
+    m_i, m_e = lift(field, field, Regions2D(hat_px, none), rig, depth=views.depth)
+    np.testing.assert_array_equal(m_i.data, lift_region(field, hat_px, rig, depth=views.depth).data)
+    assert m_e.count == 0
+    emptied_sdf = field.sdf.copy()
+    emptied_sdf[m_i.data] = field.trunc
+    from preditor3d.types import Field
+    emptied = Field(spec, emptied_sdf, field.color, field.trunc)
+    from preditor3d.lift import lift_geometry_change
+    a_i, a_e = lift(field, emptied, Regions2D(hat_px, none), rig, depth=views.depth)
+    b_i, b_e = lift_geometry_change(field, emptied, hat_px, none, rig,
+                                    lift_region(field, hat_px, rig, depth=views.depth),
+                                    lift_region(emptied, none, rig))
+    np.testing.assert_array_equal(a_i.data, b_i.data)
+    np.testing.assert_array_equal(a_e.data, b_e.data)

@@ -118,6 +118,28 @@ class Camera:
         v = self.height / 2.0 - f * cam[:, 1] / safe
         return np.stack([u, v], axis=1), depth
 
+    def unproject(self, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """Pixel coordinates (N,2) as (u, v) and depths (N,) along −Z → world points (N,3): the inverse of
+        :meth:`project` (non-finite depths give NaN points)."""
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        depth = np.asarray(depth, dtype=np.float64).reshape(-1)
+        if len(uv) != len(depth):
+            raise ValueError(f"uv has {len(uv)} points but depth has {len(depth)}")
+        d = np.where(np.isfinite(depth), depth, np.nan)
+        f = self.focal
+        cam = np.stack([(uv[:, 0] - self.width / 2.0) * d / f, -(uv[:, 1] - self.height / 2.0) * d / f, -d], axis=1)
+        return cam @ self.c2w[:3, :3].T + self.c2w[:3, 3]
+
+    def unproject_depth(self, depth: np.ndarray) -> np.ndarray:
+        """An (H,W) depth map (along −Z, inf where nothing is hit) → (H,W,3) world points at the pixel
+        centres (NaN where nothing is hit)."""
+        depth = np.asarray(depth)
+        if depth.shape != (self.height, self.width):
+            raise ValueError(f"depth must be {(self.height, self.width)}, got {depth.shape}")
+        j, i = np.meshgrid(np.arange(self.width) + 0.5, np.arange(self.height) + 0.5)
+        uv = np.stack([j.ravel(), i.ravel()], axis=1)
+        return self.unproject(uv, depth.ravel()).reshape(self.height, self.width, 3)
+
     def pixel_index(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """World points → (row, col, inside) with integer pixel indices and a mask of those in the image."""
         uv, depth = self.project(points)

@@ -18,15 +18,14 @@ from .asset import Asset
 from .cameras import four_view_rig
 from .edit2d import Editor
 from .extract import assemble
-from .fields import from_mesh
-from .lift import lift, lift_geometry_change
-from .merge import MergeConfig, merge, written
+from .fields.cache import cached_field
+from .lift import lift
+from .merge import MergeConfig, merge
 from .reconstruct import CarveReconstructor, Reconstructor
 from .render import render
 from ._signals import check_interrupted
 from .segment import ChangeDetector, RegionDetector
-from .segment.change import check_masks
-from .types import Field, GridSpec, Mask3D, Regions2D, Views
+from .types import Field, GridSpec, Mask3D, Regions2D, UserMasks, Views
 
 DEFAULT_RESOLUTION = 128
 
@@ -45,6 +44,9 @@ class EditConfig:
     """Pixels per side of the 4 views."""
     progress: bool = True
     """Show a progress bar over the stages."""
+    cache: bool = True
+    """Reuse the original's field from the on-disk cache (``$PREDITOR3D_CACHE``, else
+    ``$XDG_CACHE_HOME/preditor3d``) and store it there; False computes it afresh and writes nothing."""
 
 
 @dataclass
@@ -97,35 +99,31 @@ def run_edit(asset: Asset, user_masks: np.ndarray, editor: Editor, detector: Reg
         # 1. Render the original into the 4 views (MVDream's rig)
         with clock("render"):
             views_i = original_views or render_views(asset, config.size)
-        masks = check_masks(user_masks, views_i, "user masks")
-        if not masks.any():
-            raise ValueError("all user masks are empty: paint the region to edit")
+        masks = UserMasks.of(user_masks, views_i)  # validated here, once; every stage takes it as it is
         # 2. Synchronized multi-view edit (or the user's own edited images)
         with clock("edit 2D"):
             views_e = editor.edit(views_i, masks, source, target)
+            views_i.check_matches(views_e)
         # 3. Intended regions in 2D: what went away (original) and what came (edited)
         with clock("regions 2D"):
             regions = detector.detect(views_i, views_e, masks, source, target)
-        # 4. The exact field of the original mesh, Field_i
+        # 4. The exact field of the original mesh, Field_i (from the on-disk cache when it holds it)
         with clock("field"):
             spec = GridSpec.unit(config.resolution)
-            field_i = from_mesh(asset, spec)
+            field_i = cached_field(asset, spec, use_cache=config.cache)
         # 5. The edited object's field, Field_e
         with clock("reconstruct"):
             field_e = reconstructor.reconstruct(views_e, views_i, field_i, masks)
         # 6. Lift the 2D regions to 3D masks M_i (on Field_i) and M_e (on Field_e)
         with clock("lift"):
-            m_i = lift(field_i, regions.original, views_i.rig, depth=views_i.depth)
-            m_e = lift(field_e, regions.edited, views_i.rig, depth=views_i.depth if field_e is field_i else None)
-            m_i, m_e = lift_geometry_change(field_i, field_e, regions.original, regions.edited, views_i.rig,
-                                            m_i, m_e)
+            m_i, m_e = lift(field_i, field_e, regions, views_i.rig, depth=views_i.depth)
         # 7. Merge (Alg. 1)
         with clock("merge"):
-            merged = merge(field_i, field_e, m_i, m_e, config.merge)
+            merged, written = merge(field_i, field_e, m_i, m_e, config.merge)
         # 8. Decode the mesh; keep the original triangles where nothing changed
         with clock("extract"):
             keep = config.keep_original and config.merge.mode != "none"
             meshes, decoded = assemble(asset, merged, field_i, keep_original=keep,
-                                       where=written(m_i, m_e, config.merge))
+                                       where=written.data)
     return EditResult(meshes, views_i, views_e, regions, field_i, field_e, m_i, m_e, merged, decoded,
                       clock.timings)

@@ -7,12 +7,12 @@ Shared by the reconstruction and lifting stages (neither imports the other).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy import ndimage
 
 from .cameras import Rig
-from .fields import marching_cubes
 from .types import Field, GridSpec
 
 
@@ -26,71 +26,117 @@ class Projection:
     inside: np.ndarray
     depth: np.ndarray
 
+    @cached_property
+    def _pixels(self) -> dict:
+        return {}
+
+    def pixel(self, height: int, width: int) -> np.ndarray:
+        """(N,P) flat index into (N,height,width) images of each projection (clamped to the image; computed
+        once per image size)."""
+        hit = self._pixels.get((height, width))
+        if hit is None:
+            n = self.row.shape[0]
+            r = np.clip(self.row, 0, height - 1)
+            r *= width
+            r += np.clip(self.col, 0, width - 1)
+            r += (np.arange(n, dtype=np.int64) * (height * width))[:, None]
+            hit = self._pixels[(height, width)] = r
+        return hit
+
     def lookup(self, images: np.ndarray, fill=0) -> np.ndarray:
         """Per-view values of (N,H,W[,C]) images at the projections; ``fill`` where outside the image."""
-        n = images.shape[0]
-        r = np.clip(self.row, 0, images.shape[1] - 1)
-        c = np.clip(self.col, 0, images.shape[2] - 1)
-        vals = images[np.arange(n)[:, None], r, c]
+        n, h, w = images.shape[:3]
+        vals = images.reshape((n * h * w,) + images.shape[3:])[self.pixel(h, w)]
+        if vals.dtype == bool and vals.ndim == 2 and isinstance(fill, (bool, np.bool_)):
+            return vals & self.inside if not fill else vals | ~self.inside
         out = np.where(self.inside if vals.ndim == 2 else self.inside[..., None], vals, fill)
-        return out.astype(images.dtype)
+        return out.astype(images.dtype, copy=False)
 
 
 def project(points: np.ndarray, rig: Rig, margin: float = 0.0) -> Projection:
-    """Project unit-frame points (P,3) into every view of ``rig``. With ``margin`` (pixels), points up to
-    that far outside the image count as inside and look up the nearest border pixel."""
-    rows, cols, ins, deps = [], [], [], []
+    """Project unit-frame points (P,3) into every view of ``rig`` (the cameras' own arithmetic, in float32).
+    With ``margin`` (pixels), points up to that far outside the image count as inside and look up the
+    nearest border pixel."""
     pts = np.asarray(points, dtype=np.float32)
-    for cam in rig:
+    n, p = len(rig), len(pts)
+    row, col = np.empty((n, p), dtype=np.int64), np.empty((n, p), dtype=np.int64)
+    inside, depth = np.empty((n, p), dtype=bool), np.empty((n, p), dtype=np.float32)
+    for k, cam in enumerate(rig):
         uv, d = cam.project(pts)
-        r, c, inside = cam._pixels(uv, d)
+        u, v = uv[:, 0], uv[:, 1]
         if margin > 0:
-            inside = (d > 0) & (uv[:, 0] > -margin) & (uv[:, 0] < cam.width + margin) & (
-                uv[:, 1] > -margin) & (uv[:, 1] < cam.height + margin)
-        rows.append(r), cols.append(c), ins.append(inside), deps.append(d.astype(np.float32))
-    return Projection(np.stack(rows), np.stack(cols), np.stack(ins), np.stack(deps))
+            inside[k] = (d > 0) & (u > -margin) & (u < cam.width + margin) & (v > -margin) & (v < cam.height + margin)
+        col[k], row[k], depth[k] = np.floor(u), np.floor(v), d
+        if margin <= 0:
+            inside[k] = (d > 0) & (col[k] >= 0) & (col[k] < cam.width) & (row[k] >= 0) & (row[k] < cam.height)
+    return Projection(row, col, inside, depth)
+
+
+def _subset(proj: Projection, keep: np.ndarray) -> Projection:
+    return Projection(proj.row[:, keep], proj.col[:, keep], proj.inside[:, keep], proj.depth[:, keep])
+
+
+def _grow_masks(masks: np.ndarray | None, px: int) -> np.ndarray | None:
+    """Each view's mask grown by ``px`` pixels (a (2px+1)² square, as ``px`` 8-neighbour dilations)."""
+    if masks is None or px <= 0:
+        return masks
+    return ndimage.maximum_filter(masks.view(np.uint8), size=(1, 2 * px + 1, 2 * px + 1), mode="constant").view(bool)
 
 
 def hull_candidates(spec: GridSpec, rig: Rig, any_masks: np.ndarray | None = None,
                     all_masks: np.ndarray | None = None, within: np.ndarray | None = None,
-                    coarse: int = 4) -> np.ndarray:
+                    coarse: int = 4, return_projection: bool = False):
     """Flat indices of voxels whose centre projects into ``any_masks`` in at least one view and into
-    ``all_masks`` in every view whose image it falls in, optionally restricted to the bool grid ``within``.
+    ``all_masks`` in every view whose image it falls in, optionally restricted to the bool grid ``within``
+    (sorted). With ``return_projection`` also their :class:`Projection` (so callers need not project again).
 
-    Coarse-to-fine: blocks of ``coarse``³ voxels are tested first against masks dilated by the block's
-    projected radius, so the fine test touches only voxels that can pass.
+    Coarse-to-fine: blocks of ``4·coarse``³ and then ``coarse``³ voxels are tested first against masks
+    dilated by the block's projected radius, so the fine test touches only voxels that can pass.
     """
     if any_masks is None and all_masks is None:
         raise ValueError("hull_candidates needs any_masks, all_masks or both")
     a = spec.resolution
-    nb = -(-a // coarse)
-    bh = spec.voxel_size * coarse
-    bidx = np.stack(np.meshgrid(*(np.arange(nb),) * 3, indexing="ij"), axis=-1).reshape(-1, 3)
-    if within is not None:
-        pad = [(0, nb * coarse - a)] * 3
-        blocks = np.pad(within, pad).reshape(nb, coarse, nb, coarse, nb, coarse).any(axis=(1, 3, 5))
-        bidx = bidx[blocks.ravel()]
-    if len(bidx) == 0:
-        return np.zeros(0, dtype=np.int64)
-    bcent = spec.lo + (bidx + 0.5) * bh
-    # Block radius in pixels at the nearest possible depth, plus one pixel.
-    near = min(float(cam.distance) - 0.9 for cam in rig)
-    rad_px = int(np.ceil(rig[0].focal * (np.sqrt(3) / 2 * bh) / max(near, 1e-3))) + 1
-    grow = lambda m: None if m is None else ndimage.binary_dilation(  # noqa: E731
-        m, structure=np.ones((1, 3, 3), bool), iterations=rad_px)
-    # A block whose centre falls just off the image can still hold voxels on mask pixels at the border.
-    keep_blocks = _test(project(bcent, rig, margin=rad_px), grow(any_masks), grow(all_masks))
-    if not keep_blocks.any():
-        return np.zeros(0, dtype=np.int64)
+    empty = np.zeros(0, dtype=np.int64)
+    near = max(min(float(cam.distance) - 0.9 for cam in rig), 1e-3)  # nearest possible depth
+    sizes = [b for b in (4 * coarse, coarse) if 1 < b < a]
+    bidx = np.zeros((1, 3), dtype=np.int64)
+    parent = a  # blocks of the previous level (the whole grid at first)
+    for b in sizes:
+        # The children of the kept blocks, as blocks of size b.
+        r = -(-parent // b)
+        off = np.stack(np.meshgrid(*(np.arange(r),) * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+        bidx = (bidx[:, None, :] * (parent // b) + off[None]).reshape(-1, 3)
+        bidx = bidx[np.all(bidx * b < a, axis=1)]
+        if within is not None:
+            nb = -(-a // b)
+            padded = within if nb * b == a else np.pad(within, [(0, nb * b - a)] * 3)
+            blocks = padded.reshape(nb, b, nb, b, nb, b).any(axis=(1, 3, 5))
+            bidx = bidx[blocks[tuple(bidx.T)]]
+        if len(bidx) == 0:
+            return (empty, None) if return_projection else empty
+        bh = spec.voxel_size * b
+        bcent = spec.lo + (bidx + 0.5) * bh
+        # Block radius in pixels at the nearest possible depth, plus one pixel.
+        rad_px = int(np.ceil(rig[0].focal * (np.sqrt(3) / 2 * bh) / near)) + 1
+        # A block whose centre falls just off the image can still hold voxels on mask pixels at the border.
+        keep = _test(project(bcent, rig, margin=rad_px), _grow_masks(any_masks, rad_px),
+                     _grow_masks(all_masks, rad_px))
+        bidx = bidx[keep]
+        if len(bidx) == 0:
+            return (empty, None) if return_projection else empty
+        parent = b
     # Expand kept blocks to their voxels.
-    off = np.stack(np.meshgrid(*(np.arange(coarse),) * 3, indexing="ij"), axis=-1).reshape(-1, 3)
-    vox = (bidx[keep_blocks][:, None, :] * coarse + off[None]).reshape(-1, 3)
+    off = np.stack(np.meshgrid(*(np.arange(parent),) * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+    vox = (bidx[:, None, :] * parent + off[None]).reshape(-1, 3)
     vox = vox[np.all(vox < a, axis=1)]
-    flat = np.ravel_multi_index(tuple(vox.T), spec.shape)
+    flat = np.sort(np.ravel_multi_index(tuple(vox.T), spec.shape))
     if within is not None:
         flat = flat[within.ravel()[flat]]
-    fine = _test(project(spec.flat_centers(flat), rig), any_masks, all_masks)
-    return np.sort(flat[fine])
+    proj = project(spec.flat_centers(flat), rig)
+    fine = _test(proj, any_masks, all_masks)
+    if return_projection:
+        return flat[fine], _subset(proj, fine)
+    return flat[fine]
 
 
 def _test(proj: Projection, any_masks: np.ndarray | None, all_masks: np.ndarray | None) -> np.ndarray:
@@ -130,12 +176,13 @@ def coarse_field(field: Field, max_resolution: int = DEPTH_RESOLUTION) -> Field:
 def field_depth(field: Field, rig: Rig) -> np.ndarray:
     """(N,H,W) depth of the field's zero level set in each view (inf where nothing is hit): marching cubes
     (at most 128³), then exact ray casting of that surface. Cached on the field per rig."""
+    from .extract.marching import marching_cubes  # decoding helper only; extract imports no stage
     from .render import cast, intersector  # the renderer is a leaf module (no stage above it)
 
-    key = ("depth", id(rig))
+    key = ("depth", rig_key(rig))
     hit = field.cache.get(key)
-    if hit is not None and hit[0] is rig:
-        return hit[1]
+    if hit is not None:
+        return hit
     mesh = marching_cubes(coarse_field(field))
     n, (h, w) = len(rig), rig.size
     depth = np.full((n, h * w), np.inf, dtype=np.float32)
@@ -148,8 +195,31 @@ def field_depth(field: Field, rig: Rig) -> np.ndarray:
         hit = face >= 0
         depth[k, hit] = (pts[hit] - cam.position) @ (-cam.c2w[:3, 2])
     depth = depth.reshape(n, h, w)
-    field.cache[key] = (rig, depth)
+    field.cache[key] = depth
     return depth
+
+
+def rig_key(rig: Rig) -> tuple:
+    """A hashable key of a rig's cameras by value (two rigs read from the same cameras.json agree)."""
+    return (rig.name,) + tuple((c.width, c.height, c.fov, np.asarray(c.c2w, dtype=np.float64).tobytes())
+                               for c in rig)
+
+
+def mark_edited(field: Field, base: Field, box: tuple[slice, slice, slice] | None) -> Field:
+    """Record on ``field`` that outside ``box`` it equals ``base`` bit for bit (None: nowhere differs)."""
+    field.cache["edited_from"] = (base, box)
+    return field
+
+
+def edited_box(field: Field, base: Field) -> tuple[slice, slice, slice] | None:
+    """The box outside which ``field`` equals ``base`` (recorded by :func:`mark_edited`; the whole grid
+    when nothing was recorded, None when the two are the same field or nothing differs)."""
+    if field is base:
+        return None
+    hit = field.cache.get("edited_from")
+    if hit is not None and hit[0] is base:
+        return hit[1]
+    return tuple(slice(0, n) for n in field.spec.shape)
 
 
 def visibility(proj: Projection, depth: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:

@@ -13,8 +13,9 @@ import trimesh
 from scipy import ndimage
 
 from ..asset import Asset, Part, vertex_colors_for_gltf
-from ..fields import bounding_box, marching_cubes
+from ..fields import bounding_box
 from ..types import Field, Mask3D
+from .marching import marching_cubes
 
 
 def changed_region(merged: Field, original: Field, margin_voxels: int = 2, tol: float = 1e-6,

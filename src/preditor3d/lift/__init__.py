@@ -1,6 +1,9 @@
-"""Stage 5a: lift 2D region masks to a 3D mask on a field's grid (M_i on the original, M_e on the edited).
+"""Stage 6: lift the 2D regions to 3D masks, M_i on the original field and M_e on the edited one.
 
-A voxel of the object or of its truncation band outside it (sdf < trunc) belongs to the region when
+:func:`lift` is the step: each region is lifted on its field by visibility (:func:`lift_region`), then
+the reconstruction's own geometric evidence is added (:func:`lift_geometry_change`).
+
+A voxel of the object or of its truncation band outside it (sdf < trunc) belongs to a region when
 
 * some view sees it (it lies on the depth map there) and **every** view that sees it has the region
   mask set at its pixel; or
@@ -14,8 +17,8 @@ import numpy as np
 from scipy import ndimage
 
 from ..cameras import Rig
-from ..types import Field, Mask3D
-from ..voxels import depth_voxel, field_depth, hull_candidates, project, visibility
+from ..types import Field, Mask3D, Regions2D
+from ..voxels import depth_voxel, edited_box, field_depth, hull_candidates, project, visibility
 
 #: Depth tolerance for "this view sees this voxel", in voxels.
 VISIBILITY_TOL_VOXELS = 2.0
@@ -24,8 +27,19 @@ VISIBILITY_TOL_VOXELS = 2.0
 GROW_PX = 1
 
 
-def lift(field: Field, regions: np.ndarray, rig: Rig, depth: np.ndarray | None = None,
-         tol_voxels: float = VISIBILITY_TOL_VOXELS) -> Mask3D:
+def lift(field_i: Field, field_e: Field, regions: Regions2D, rig: Rig, depth: np.ndarray | None = None,
+         tol_voxels: float = VISIBILITY_TOL_VOXELS) -> tuple[Mask3D, Mask3D]:
+    """M_i (what went away, on ``field_i``) and M_e (what came, on ``field_e``) from the 2D ``regions``.
+    ``depth`` (N,H,W) is the original's depth per view (the renderer's, exact); the edited field's depth
+    is computed from it unless the reconstruction changed nothing (``field_e is field_i``)."""
+    m_i = lift_region(field_i, regions.original, rig, depth=depth, tol_voxels=tol_voxels)
+    m_e = lift_region(field_e, regions.edited, rig, depth=depth if field_e is field_i else None,
+                      tol_voxels=tol_voxels)
+    return lift_geometry_change(field_i, field_e, regions.original, regions.edited, rig, m_i, m_e)
+
+
+def lift_region(field: Field, regions: np.ndarray, rig: Rig, depth: np.ndarray | None = None,
+                tol_voxels: float = VISIBILITY_TOL_VOXELS) -> Mask3D:
     """3D mask of ``regions`` (N,H,W bool) on ``field``. ``depth`` (N,H,W) is the field's depth per view
     (e.g. the renderer's exact depth of the original mesh); computed from the field when omitted."""
     regions = np.asarray(regions, dtype=bool)
@@ -36,12 +50,12 @@ def lift(field: Field, regions: np.ndarray, rig: Rig, depth: np.ndarray | None =
     if not regions.any():
         return Mask3D(spec, out)
     regions = _grow(regions)
-    cand = hull_candidates(spec, rig, any_masks=regions, within=field.sdf < field.trunc)
+    cand, proj = hull_candidates(spec, rig, any_masks=regions, within=field.sdf < field.trunc,
+                                 return_projection=True)
     if len(cand) == 0:
         return Mask3D(spec, out)
     if depth is None:
         depth = field_depth(field, rig)
-    proj = project(spec.flat_centers(cand), rig)
     inmask = proj.lookup(regions, fill=False)
     # One tolerance for M_i and M_e alike (the edited field's depth is only as fine as field_depth's grid),
     # so the two masks agree wherever the two fields agree.
@@ -72,10 +86,17 @@ def lift_geometry_change(field_i: Field, field_e: Field, regions_i: np.ndarray, 
     :func:`lift` drops the voxel), while geometry changes outside every region stay out.
     """
     spec = field_i.spec
+    if field_e is field_i:
+        return m_i, m_e
+    # Occupancy can only differ where the reconstruction wrote: its box (the whole grid if unknown).
+    box = edited_box(field_e, field_i)
+    if box is None:
+        return m_i, m_e
+    occ_i, occ_e = field_i.sdf[box] < 0, field_e.sdf[box] < 0
     out = []
-    for mask, change, regions in ((m_i, field_i.occupancy & ~field_e.occupancy, regions_i),
-                                  (m_e, field_e.occupancy & ~field_i.occupancy, regions_e)):
-        flat = np.flatnonzero(change)
+    for mask, change, regions in ((m_i, occ_i & ~occ_e, regions_i), (m_e, occ_e & ~occ_i, regions_e)):
+        local = np.unravel_index(np.flatnonzero(change), change.shape)
+        flat = np.ravel_multi_index(tuple(i + sl.start for i, sl in zip(local, box)), spec.shape)
         data = mask.data
         if len(flat) and regions.any():
             proj = project(spec.flat_centers(flat), rig)

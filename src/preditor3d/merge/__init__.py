@@ -20,10 +20,9 @@ line 2 (copy-paste), ``average`` runs all five lines.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
-from scipy import ndimage
 
 from ..fields import bounding_box, dilate_local
 from ..types import Field, Mask3D
@@ -50,28 +49,31 @@ class MergeConfig:
             raise ValueError(f"theta must be in [0, 1], got {self.theta!r}")
 
 
-def written(m_i: Mask3D, m_e: Mask3D, config: MergeConfig) -> np.ndarray:
-    """(A,A,A) bool: every voxel :func:`merge` may write — M_i ∪ M_e, plus the band N of line 3 when
-    averaging. Outside it the merged field is the original, bit for bit."""
-    out = m_i.data | m_e.data
-    if config.mode == "average" and config.dilation > 0:
-        out |= dilate_local(m_e.data, config.dilation)
-    return out
+class Merged(NamedTuple):
+    """What :func:`merge` returns: the merged field and every voxel it wrote (M_i ∪ M_e, plus the band N of
+    line 3 when averaging; the whole grid for ``none``). Outside ``written`` the field is the original's,
+    bit for bit."""
+
+    field: Field
+    written: Mask3D
 
 
-def merge(original: Field, edited: Field, m_i: Mask3D, m_e: Mask3D, config: MergeConfig = MergeConfig()) -> Field:
-    """Alg. 1. Inputs are left untouched; the result is a new :class:`Field` on the same grid."""
+def merge(original: Field, edited: Field, m_i: Mask3D, m_e: Mask3D, config: MergeConfig = MergeConfig()) -> Merged:
+    """Alg. 1. Inputs are left untouched; the result is a new :class:`Field` on the same grid, with the
+    voxels it wrote."""
     if original.spec != edited.spec or m_i.spec != original.spec or m_e.spec != original.spec:
         raise ValueError("fields and masks must share one grid (GridSpec)")
     if config.mode == "none":
-        return edited
+        return Merged(edited, Mask3D(original.spec, np.ones(original.spec.shape, dtype=bool)))
+    grow = config.dilation if config.mode == "average" else 0
+    n_full = dilate_local(m_e.data, grow) if grow > 0 and m_e.data.any() else m_e.data  # N of line 3, once
+    written = m_i.data | n_full
     sdf = original.sdf.copy()
     color = original.color.copy()
-    grow = config.dilation if config.mode == "average" else 0
-    n_full = dilate_local(m_e.data, grow) if grow > 0 else m_e.data  # N of line 3, computed once
-    box = bounding_box(m_i.data | n_full)
+    box = bounding_box(written)
     if box is None:  # nothing to merge
-        return Field(spec=original.spec, sdf=sdf, color=color, trunc=original.trunc)
+        return Merged(Field(spec=original.spec, sdf=sdf, color=color, trunc=original.trunc),
+                      Mask3D(original.spec, written))
     # Every line of Alg. 1 touches only voxels in the masks' bounding box (grown by d): work there.
     mi, me = m_i.data[box], m_e.data[box]
     s, c = sdf[box], color[box]
@@ -86,35 +88,12 @@ def merge(original: Field, edited: Field, m_i: Mask3D, m_e: Mask3D, config: Merg
         k = me ^ n_full[box]
         # 5: V[K] ← θ·V_i[K] + (1−θ)·V_e[K]   (V_i here is the field after lines 1–2)
         t = np.float32(config.theta)
-        sdf_k = s[k]
-        s[k] = t * sdf_k + (1 - t) * es[k]
+        sdf_k, esk, eck = s[k], es[k], ec[k]
+        s[k] = t * sdf_k + (1 - t) * esk
         # Colour only means something near a surface: blend where both fields are in their truncation
         # band, otherwise take the one that is (away from every surface the colour is never used).
         near_i = (np.abs(sdf_k) < original.trunc)[:, None]
-        near_e = (np.abs(es[k]) < edited.trunc)[:, None]
-        blend = t * c[k] + (1 - t) * ec[k]
-        c[k] = np.where(near_i & near_e, blend, np.where(near_e, ec[k], c[k]))
-    return Field(spec=original.spec, sdf=sdf, color=color, trunc=original.trunc)
-
-
-def merge_reference(original: Field, edited: Field, m_i: Mask3D, m_e: Mask3D, config: MergeConfig) -> Field:
-    """Slow, obviously-correct Alg. 1, voxel by voxel over the masks' bounding box (tests only)."""
-    if config.mode == "none":
-        return edited
-    sdf, color = original.sdf.copy(), original.color.copy()
-    me = m_e.data
-    n = ndimage.binary_dilation(me, iterations=config.dilation) if config.dilation else me.copy()
-    for idx in zip(*np.nonzero(m_i.data | n)):
-        if m_i.data[idx]:
-            sdf[idx] = original.trunc
-        if me[idx]:
-            sdf[idx], color[idx] = edited.sdf[idx], edited.color[idx]
-    if config.mode == "average":
-        for idx in zip(*np.nonzero(n & ~me)):
-            near_i, near_e = abs(sdf[idx]) < original.trunc, abs(edited.sdf[idx]) < edited.trunc
-            sdf[idx] = config.theta * sdf[idx] + (1 - config.theta) * edited.sdf[idx]
-            if near_i and near_e:
-                color[idx] = config.theta * color[idx] + (1 - config.theta) * edited.color[idx]
-            elif near_e:
-                color[idx] = edited.color[idx]
-    return Field(spec=original.spec, sdf=sdf, color=color, trunc=original.trunc)
+        near_e = (np.abs(esk) < edited.trunc)[:, None]
+        ck = c[k]
+        c[k] = np.where(near_i & near_e, t * ck + (1 - t) * eck, np.where(near_e, eck, ck))
+    return Merged(Field(spec=original.spec, sdf=sdf, color=color, trunc=original.trunc), Mask3D(original.spec, written))

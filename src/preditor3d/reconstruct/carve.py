@@ -26,8 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from ..types import Field, Views
-from ..voxels import depth_voxel, field_depth, hull_candidates, project, visibility
+from ..types import Field, GridSpec, Views
+from ..voxels import Projection, depth_voxel, field_depth, hull_candidates, mark_edited, project, visibility
 
 
 @dataclass
@@ -56,18 +56,18 @@ class CarveReconstructor:
         # --- the touch region T -------------------------------------------------------------------
         # Candidates: in some view's mask, and in every view on the mask or on either silhouette (a voxel
         # can only hide behind the original object, and new content lies on the edited one).
-        cand = hull_candidates(spec, rig, any_masks=masks,
-                               all_masks=masks | original_views.silhouette | edited.silhouette)
+        cand, proj = hull_candidates(spec, rig, any_masks=masks,
+                                     all_masks=masks | original_views.silhouette | edited.silhouette,
+                                     return_projection=True)
         if len(cand) == 0:
             return original
-        proj = project(spec.flat_centers(cand), rig)
         inmask = proj.lookup(masks, fill=False)
         _, occluded = visibility(proj, depth_o, tol)
         touch = (inmask | occluded | ~proj.inside).all(axis=0)
         cand = cand[touch]
         if len(cand) == 0:
             return original
-        proj = project(spec.flat_centers(cand), rig)
+        proj = Projection(proj.row[:, touch], proj.col[:, touch], proj.inside[:, touch], proj.depth[:, touch])
 
         # --- carving rules 1–3 --------------------------------------------------------------------
         cover = proj.lookup(edited.silhouette, fill=True)  # off-image views do not carve
@@ -89,17 +89,17 @@ class CarveReconstructor:
         sdf = original.sdf.copy()
         color = original.color.copy()
         flip = cand[occ_e != occ_o]
-        reshaped = np.zeros(spec.shape, dtype=bool)
-        if len(flip):
-            self._resample_sdf(sdf, original, cand, occ_e, flip, reshaped)
+        zone = self._resample_sdf(sdf, original, cand, occ_e, flip) if len(flip) else None
         result = Field(spec=spec, sdf=sdf, color=color, trunc=original.trunc)
-        self._recolor(result, original, edited, cand, tol, reshaped)
-        return result
+        self._recolor(result, original, edited, cand, tol, zone)
+        # Everything written lies in the box of T and of the re-distanced zone.
+        box = bounding_box_of(spec, cand, zone)
+        return mark_edited(result, original, box)
 
     def _resample_sdf(self, sdf: np.ndarray, original: Field, cand: np.ndarray, occ_e: np.ndarray,
-                      flip: np.ndarray, reshaped: np.ndarray) -> None:
-        """Signed distance from the new occupancy, written where it can differ from the original (that zone
-        is marked in ``reshaped``)."""
+                      flip: np.ndarray) -> tuple[tuple[slice, slice, slice], np.ndarray]:
+        """Signed distance from the new occupancy, written where it can differ from the original; returns
+        that zone as (box, bool array over the box)."""
         spec, h, trunc = original.spec, original.spec.voxel_size, original.trunc
         r = int(np.ceil(trunc / h)) + 2
         idx = np.stack(np.unravel_index(flip, spec.shape), axis=1)
@@ -121,10 +121,10 @@ class CarveReconstructor:
         zone = ndimage.binary_dilation(zone, iterations=r)
         sub = sdf[box]
         sub[zone] = np.clip(local[zone], -trunc, trunc).astype(np.float32)
-        reshaped[box] |= zone
+        return box, zone
 
     def _recolor(self, field: Field, original: Field, edited: Views, cand: np.ndarray, tol: float,
-                 reshaped: np.ndarray) -> None:
+                 zone: tuple[tuple[slice, slice, slice], np.ndarray] | None) -> None:
         """Colour the surface voxels of T from the edited view that sees each most squarely."""
         spec = field.spec
         near = np.abs(field.sdf.ravel()[cand]) < field.trunc
@@ -153,7 +153,7 @@ class CarveReconstructor:
         # Unseen surface voxels whose surface may have changed (new, or near a carved/filled voxel) take
         # the nearest seen colour; unseen voxels elsewhere keep the original's colour.
         unseen = vox[~seen]
-        unseen = unseen[~original.band.ravel()[unseen] | reshaped.ravel()[unseen]]
+        unseen = unseen[~(np.abs(original.sdf.ravel()[unseen]) < original.trunc) | _in_zone(spec, unseen, zone)]
         if len(unseen) and seen.any():
             from scipy.spatial import cKDTree
 
@@ -173,3 +173,33 @@ def _gradient_at(sdf: np.ndarray, flat: np.ndarray) -> np.ndarray:
         dn[:, axis] = np.maximum(dn[:, axis] - 1, 0)
         grad[:, axis] = sdf[tuple(up.T)] - sdf[tuple(dn.T)]
     return grad
+
+
+def _in_zone(spec: GridSpec, flat: np.ndarray, zone: tuple[tuple[slice, slice, slice], np.ndarray] | None
+             ) -> np.ndarray:
+    """Which flat voxel indices fall in ``zone`` (a box and a bool array over it)."""
+    if zone is None or len(flat) == 0:
+        return np.zeros(len(flat), dtype=bool)
+    box, mask = zone
+    idx = np.stack(np.unravel_index(flat, spec.shape), axis=1) - np.array([sl.start for sl in box])
+    ok = np.all((idx >= 0) & (idx < np.array(mask.shape)), axis=1)
+    out = np.zeros(len(flat), dtype=bool)
+    out[ok] = mask[tuple(idx[ok].T)]
+    return out
+
+
+def bounding_box_of(spec: GridSpec, flat: np.ndarray, zone: tuple[tuple[slice, slice, slice], np.ndarray] | None
+                    ) -> tuple[slice, slice, slice] | None:
+    """The bounding box of flat voxel indices and of a zone's box (None if both are empty)."""
+    los, his = [], []
+    if len(flat):
+        idx = np.unravel_index(flat, spec.shape)
+        los.append([int(i.min()) for i in idx])
+        his.append([int(i.max()) + 1 for i in idx])
+    if zone is not None:
+        los.append([sl.start for sl in zone[0]])
+        his.append([sl.stop for sl in zone[0]])
+    if not los:
+        return None
+    lo, hi = np.min(los, axis=0), np.max(his, axis=0)
+    return tuple(slice(int(x), int(y)) for x, y in zip(lo, hi))

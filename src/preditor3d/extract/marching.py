@@ -1,0 +1,37 @@
+"""Marching cubes on a field's truncation band (scikit-image), with trilinear vertex colours."""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+from scipy import ndimage
+from skimage import measure
+
+from ..fields.grid import bounding_box, trilinear
+from ..types import Field
+
+
+def marching_cubes(field: Field, region: np.ndarray | None = None) -> trimesh.Trimesh:
+    """The zero level set of ``field`` in the unit frame with sRGB vertex colours (``visual.vertex_colors``
+    holds them as 8-bit sRGB). ``region`` restricts the surface to voxels of a bool grid."""
+    spec, h = field.spec, field.spec.voxel_size
+    # Work in the bounding box of the region (or of the band): marching cubes never leaves it.
+    box = bounding_box(region if region is not None else field.band, pad=2)
+    if box is None:
+        return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), process=False)
+    sdf = field.sdf[box]
+    mask = ndimage.binary_dilation(np.abs(sdf) < field.trunc, iterations=1)
+    if region is not None:
+        mask &= ndimage.binary_dilation(region[box], iterations=1)
+    if not mask.any() or sdf[mask].min() >= 0 or sdf[mask].max() <= 0:
+        return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), process=False)
+    verts, faces, _, _ = measure.marching_cubes(sdf, level=0.0, spacing=(h, h, h), mask=mask,
+                                                allow_degenerate=False)
+    origin = np.array([sl.start for sl in box], dtype=np.float64)
+    verts = verts + spec.lo + (origin + 0.5) * h
+    # scikit-image's default ("descent") orientation already points the faces outward for a field that
+    # grows outward.
+    colors = np.clip(trilinear(field.color, spec, verts), 0, 1)
+    mesh = trimesh.Trimesh(verts, faces, process=False)
+    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.round(colors * 255).astype(np.uint8))
+    return mesh
