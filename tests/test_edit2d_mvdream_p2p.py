@@ -1,5 +1,10 @@
 """Prompt-to-Prompt on the multi-view UNet: token maps, the maps the controller really uses, and that the
-source branch and the UNet's processors are left alone."""
+source branch and the UNet's processors are left alone.
+
+The oracle lives here, not in the package: :class:`ReferenceP2PProcessor` overrides the processor's
+``attend`` extension point with the slow, explicit path (A = softmax(QKᵀ/√d) in float32, edited, times V)
+and records every layer's own and used maps. The fast path must match it within 1e-5 (absolute, relative
+1e-4) per layer and 1e-4·max(1, max|latent|) on the final latents."""
 
 import numpy as np
 import pytest
@@ -10,8 +15,8 @@ pytest.importorskip("transformers")
 
 from preditor3d.edit2d.mvdream.blend import BatchLayout  # noqa: E402
 from preditor3d.edit2d.mvdream.p2p import (  # noqa: E402
-    P2PController, align_tokens, attention_controller, refinement_edit, refinement_mapper, replacement_edit,
-    token_edit,
+    P2PController, P2PProcessor, align_tokens, attention_controller, refinement_edit, refinement_mapper,
+    replacement_edit, token_edit,
 )
 from preditor3d.edit2d.mvdream.pipeline import MVDreamEditConfig, MVDreamEditor, with_config  # noqa: E402
 from preditor3d.edit2d.mvdream.testing import box_masks, synthetic_views, tiny_components, toy_tokenizer  # noqa: E402
@@ -111,13 +116,62 @@ def scene():
     return synthetic_views(64, seed=1), box_masks(64)
 
 
-def check_records(result, edit, layout, cross_steps, self_steps, self_max_tokens):
+Records = dict[tuple[int, str], dict[str, torch.Tensor]]
+
+
+class ReferenceP2PProcessor(P2PProcessor):
+    """The explicit reference: forms A = softmax(QKᵀ/√d), edits it as the module docstring claims, keeps
+    ``{"own": A, "used": A′}`` (CPU float32, (rows, heads, queries, keys)) in ``records[(step, layer)]`` and
+    returns A′V."""
+
+    def __init__(self, controller: P2PController, name: str, records: Records) -> None:
+        super().__init__(controller, name)
+        self.records = records
+
+    def attend(self, q, k, v, cross, active, rows, src, tid):
+        c = self.controller
+        scale = q.shape[-1] ** -0.5
+        own = torch.softmax(torch.matmul(q.float(), k.float().transpose(-1, -2)) * scale, dim=-1)
+        used = own.clone()
+        if active:
+            if cross:
+                used[rows] = (torch.matmul(own[src], c.weights[tid][:, None])
+                              + own[rows] * c.keep[tid][:, None, None, :])
+            else:
+                used[rows] = own[src]
+        self.records[(c.step, self.name)] = {"own": own.detach().cpu(), "used": used.detach().cpu()}
+        return torch.matmul(used, v.float()).to(v.dtype)
+
+
+class ComparingP2PProcessor(ReferenceP2PProcessor):
+    """Runs the fast path and the reference on every layer, checks they agree, and returns the fast one."""
+
+    def attend(self, q, k, v, cross, active, rows, src, tid):
+        ref = super().attend(q, k, v, cross, active, rows, src, tid)
+        fast = P2PProcessor.attend(self, q, k, v, cross, active, rows, src, tid)
+        torch.testing.assert_close(fast, ref, atol=1e-5, rtol=1e-4, msg=lambda m: f"{self.name}: {m}")
+        return fast
+
+
+def run_with(editor, views, masks, source, target, processor=ReferenceP2PProcessor):
+    """``editor.run`` through prepare / step / decode with ``processor`` in every layer: (result, records)."""
+    records: Records = {}
+    state = editor.prepare(views, masks, source, target)
+    assert state.controller is not None
+    with torch.inference_mode(), attention_controller(
+            editor.unet, state.controller, processor=lambda c, name: processor(c, name, records)):
+        for i in range(len(state.schedule)):
+            editor.step(state, i)
+    return editor.decode(state), records
+
+
+def check_records(records, edit, layout, cross_steps, self_steps, self_max_tokens):
     rows_c, src_c, _ = layout.edited_rows(per_view=True)
     rows_s, src_s, _ = layout.edited_rows(per_view=False)
     w = torch.from_numpy(edit.weights)
     keep = torch.from_numpy(edit.keep)
     changed = {"cross": 0, "self": 0}
-    for (step, name), rec in result.attention.items():
+    for (step, name), rec in records.items():
         own, used = rec["own"], rec["used"]
         cross = name.endswith("attn2")
         rows, src = (rows_c, src_c) if cross else (rows_s, src_s)
@@ -141,15 +195,15 @@ def check_records(result, edit, layout, cross_steps, self_steps, self_max_tokens
 
 def test_controller_replaces_exactly_the_maps_and_steps_it_claims(editor, scene, tok):
     views, masks = scene
-    res = editor.run(views, masks, "a red cat", "a zzz cat", record_attention=True)
+    _, records = run_with(editor, views, masks, "a red cat", "a zzz cat")
     layout = BatchLayout(1, 1, 4)
-    assert {s for s, _ in res.attention} == {0, 1, 2}
-    assert len(res.attention) == 3 * len(editor.unet.attn_processors)
-    changed = check_records(res, replacement_edit(tok, "a red cat", "a zzz cat", L), layout,
+    assert {s for s, _ in records} == {0, 1, 2}
+    assert len(records) == 3 * len(editor.unet.attn_processors)
+    changed = check_records(records, replacement_edit(tok, "a red cat", "a zzz cat", L), layout,
                             cross_steps=2, self_steps=1, self_max_tokens=16)
     assert changed["cross"] > 0 and changed["self"] > 0  # the replacement did change the targets' maps
-    res2 = editor.run(views, masks, "a red cat", "a red cat with a hat", record_attention=True)
-    changed2 = check_records(res2, refinement_edit(tok, "a red cat", "a red cat with a hat", L), layout,
+    _, records2 = run_with(editor, views, masks, "a red cat", "a red cat with a hat")
+    changed2 = check_records(records2, refinement_edit(tok, "a red cat", "a red cat with a hat", L), layout,
                              cross_steps=2, self_steps=1, self_max_tokens=16)
     assert changed2["cross"] > 0
 
@@ -158,9 +212,13 @@ def test_fast_path_equals_the_explicit_reference(editor, scene):
     views, masks = scene
     for target in ("a zzz cat", "a red cat with a hat"):
         fast = editor.run(views, masks, "a red cat", target)
-        slow = editor.run(views, masks, "a red cat", target, record_attention=True)
+        slow, _ = run_with(editor, views, masks, "a red cat", target)
         scale = max(1.0, float(np.abs(slow.latents).max()))
         np.testing.assert_allclose(fast.latents, slow.latents, atol=1e-4 * scale, rtol=0)
+        # Layer by layer on the fast path's own inputs (checked inside the processor); the result is the run's.
+        checked, records = run_with(editor, views, masks, "a red cat", target, processor=ComparingP2PProcessor)
+        assert len(records) == 3 * len(editor.unet.attn_processors)
+        assert np.array_equal(checked.latents, fast.latents)
 
 
 def test_source_branch_is_untouched_by_the_controller(editor, scene):
@@ -169,11 +227,12 @@ def test_source_branch_is_untouched_by_the_controller(editor, scene):
     off = with_config(editor, p2p="none").run(views, masks, "a red cat", "a zzz cat")
     assert np.array_equal(on.source_latents, off.source_latents)
     assert not np.allclose(on.latents, off.latents)  # while the target did change
-    rec_on = editor.run(views, masks, "a red cat", "a zzz cat", record_attention=True).attention
-    rec_off = with_config(editor, cross_replace=0.0, self_replace=0.0).run(
-        views, masks, "a red cat", "a zzz cat", record_attention=True).attention
+    _, rec_on = run_with(editor, views, masks, "a red cat", "a zzz cat")
+    _, rec_off = run_with(with_config(editor, cross_replace=0.0, self_replace=0.0), views, masks,
+                          "a red cat", "a zzz cat")
     src_rows = BatchLayout(1, 1, 4).grid()[1] == 0
     src_samples = BatchLayout(1, 1, 4).grid(per_view=False)[1] == 0
+    assert rec_on.keys() == rec_off.keys()
     for key, rec in rec_on.items():
         sel = src_rows if key[1].endswith("attn2") else src_samples
         assert torch.equal(rec["own"][sel], rec_off[key]["own"][sel]), key

@@ -24,6 +24,7 @@ from pathlib import Path  # noqa: E402
 EXIT_USAGE = 2
 EXIT_INTERNAL = 1
 MESH_SUFFIXES_OUT = (".glb", ".obj", ".ply")
+MERGE_MODES = ("none", "copy", "average")  # merge.MODES, without importing the merge stage for --help
 
 
 class CliError(Exception):
@@ -194,8 +195,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", default="preditor3d-bench", help="output folder")
     b.add_argument("--meshes", metavar="DIR", help="also make cases from every mesh in this folder (a mesh "
                    "that cannot be used is skipped with a note in the report)")
-    b.add_argument("--resolution", type=res, nargs="+", default=[128], help="grid resolution(s)")
-    b.add_argument("--merge", nargs="+", default=["none", "copy", "average"], choices=("none", "copy", "average"),
+    b.add_argument("--resolution", type=res, nargs="+", default=None,
+                   help="grid resolution(s) (default: the edit's, 128)")
+    b.add_argument("--merge", nargs="+", default=list(MERGE_MODES), choices=MERGE_MODES,
                    help="merge modes to compare")
     b.add_argument("--regions", nargs="+", default=["change", "given"], choices=("change", "given", "grounded"),
                    help="region backends: change, given (the true 2D regions: an oracle), grounded")
@@ -487,6 +489,7 @@ def _cmd_bench(args) -> int:
     from .evaluate.runner import BENCH_FILES, bench_command
     from .safeio import iter_files, staged_folder
 
+    args.resolution = args.resolution or [_default_resolution()]
     for a in args.resolution:
         limits.check_resolution(a)
     meshes = _need_dir(args.meshes, "--meshes folder")

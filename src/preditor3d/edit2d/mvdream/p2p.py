@@ -16,19 +16,19 @@ target row the controller edits the attention maps A = softmax(QKᵀ/√d):
 
 Fast path: the maps are never materialised. Since A′V = A_src(W V_tgt) + A_tgt(β ⊙ V_tgt) and
 A_src V_tgt is attention with the source's queries and keys, both terms are single
-``scaled_dot_product_attention`` calls. With ``record=True`` the controller takes the slow, explicit path
-(softmax of QKᵀ, edit, product) and keeps the maps it used, which is how the tests check the fast path and
-the claims above. Source rows and unconditional rows are never touched.
+``scaled_dot_product_attention`` calls. Source rows and unconditional rows are never touched.
 
 Install the controller with :func:`attention_controller`, a context manager that restores the UNet's
-original processors on exit, also after an error.
+original processors on exit, also after an error. Extension point: one layer's attention (q, k, v → the
+output before the out-projection) is :meth:`P2PProcessor.attend`; a subclass passed as ``processor=`` to
+:func:`attention_controller` can observe or replace it (the tests' explicit, recording reference does).
 """
 
 from __future__ import annotations
 
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -185,13 +185,12 @@ class P2PController:
 
     ``edits`` holds one :class:`TokenEdit` per target branch (None: that target gets no cross-attention edit).
     ``steps`` is the number of denoising steps of the edit; the pipeline calls :meth:`begin_step` before
-    each UNet call. With ``record=True`` every layer's maps are kept in ``records[(step, layer)]`` as
-    ``{"own": A, "used": A′}`` (CPU float32, (rows, heads, queries, keys)).
+    each UNet call.
     """
 
     def __init__(self, layout: BatchLayout, edits: Sequence[TokenEdit | None], steps: int,
                  cross_replace: float, self_replace: float, self_max_tokens: int,
-                 device: torch.device | str = "cpu", record: bool = False) -> None:
+                 device: torch.device | str = "cpu") -> None:
         if len(edits) != layout.targets:
             raise ValueError(f"need one token edit per target branch: {layout.targets} targets, {len(edits)} edits")
         for name, frac in (("cross_replace", cross_replace), ("self_replace", self_replace)):
@@ -201,8 +200,6 @@ class P2PController:
         self.cross_steps = int(steps * cross_replace)
         self.self_steps = int(steps * self_replace)
         self.self_max_tokens = int(self_max_tokens)
-        self.record = record
-        self.records: dict[tuple[int, str], dict[str, torch.Tensor]] = {}
         self.step = 0
         dev = torch.device(device)
         lengths = {e.weights.shape[0] for e in edits if e is not None}
@@ -244,7 +241,10 @@ class P2PController:
 
 
 class P2PProcessor:
-    """Attention processor that applies a :class:`P2PController` in one layer."""
+    """Attention processor that applies a :class:`P2PController` in one layer.
+
+    Subclasses may override :meth:`attend` to observe or replace how the layer's attention is computed.
+    """
 
     def __init__(self, controller: P2PController, name: str) -> None:
         self.controller = controller
@@ -263,12 +263,20 @@ class P2PProcessor:
         else:
             active = c.self_active(q.shape[2] // c.layout.views)
         rows, src, tid = c.rows(cross, per_view)
-        if c.record:
-            return attn.project_out(self._explicit(q, k, v, cross, active, rows, src, tid))
+        return attn.project_out(self.attend(q, k, v, cross, active and rows.numel() > 0, rows, src, tid))
+
+    def attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, cross: bool, active: bool,
+               rows: torch.Tensor, src: torch.Tensor, tid: torch.Tensor) -> torch.Tensor:
+        """The layer's attention output (rows, heads, queries, dim), before the out-projection.
+
+        q, k, v: (rows, heads, tokens, dim); ``cross``: a cross-attention layer; ``active``: whether the
+        edit applies at this layer and step; ``rows``/``src``/``tid``: the edited rows, their source rows and
+        their target index (:meth:`P2PController.rows`). The edited rows' maps follow the module docstring.
+        """
         o = F.scaled_dot_product_attention(q, k, v)
-        if active and rows.numel():
+        if active:
             o[rows] = self._edited(q, k, v, cross, rows, src, tid)
-        return attn.project_out(o)
+        return o
 
     def _edited(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, cross: bool,
                 rows: torch.Tensor, src: torch.Tensor, tid: torch.Tensor) -> torch.Tensor:
@@ -284,30 +292,20 @@ class P2PProcessor:
             o = o + F.scaled_dot_product_attention(q[rows], k[rows], keep * vt)
         return o
 
-    def _explicit(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, cross: bool, active: bool,
-                  rows: torch.Tensor, src: torch.Tensor, tid: torch.Tensor) -> torch.Tensor:
-        """The slow reference: form A = softmax(QKᵀ/√d), edit it, record it, return A′V."""
-        c = self.controller
-        scale = q.shape[-1] ** -0.5
-        own = torch.softmax(torch.matmul(q.float(), k.float().transpose(-1, -2)) * scale, dim=-1)
-        used = own.clone()
-        if active and rows.numel():
-            if cross:
-                used[rows] = (torch.matmul(own[src], c.weights[tid][:, None])
-                              + own[rows] * c.keep[tid][:, None, None, :])
-            else:
-                used[rows] = own[src]
-        c.records[(c.step, self.name)] = {"own": own.detach().cpu(), "used": used.detach().cpu()}
-        return torch.matmul(used, v.float()).to(v.dtype)
+
+#: Builds one layer's processor from the controller and the layer's name (a :class:`P2PProcessor` subclass).
+ProcessorFactory = Callable[[P2PController, str], P2PProcessor]
 
 
 @contextmanager
-def attention_controller(unet: MultiViewUNet, controller: P2PController) -> Iterator[P2PController]:
-    """Install ``controller`` in every attention layer of ``unet`` for the ``with`` block; the original
-    processors are put back on exit, whatever happens inside."""
+def attention_controller(unet: MultiViewUNet, controller: P2PController,
+                         processor: ProcessorFactory = P2PProcessor) -> Iterator[P2PController]:
+    """Install ``controller`` in every attention layer of ``unet`` for the ``with`` block, one
+    ``processor(controller, name)`` per layer; the original processors are put back on exit, whatever
+    happens inside."""
     saved = unet.attn_processors
     try:
-        unet.set_attn_processor({name: P2PProcessor(controller, name) for name in saved})
+        unet.set_attn_processor({name: processor(controller, name) for name in saved})
         yield controller
     finally:
         unet.set_attn_processor(saved)

@@ -54,8 +54,7 @@ class EditResult:
     S seeds and R targets; decoded (S,R,N,H,W,3): the raw decode of the edited latents; reconstruction
     (S,N,H,W,3): the decoded source branch; latents (S,R,N,4,h,w), source_latents (S,N,4,h,w) and
     input_latents (N,4,h,w): final latents; intermediates / predicted_x0 (T,S,R,N,4,h,w): the targets'
-    latents after each step and their x̂₀ predictions, when asked for; attention: the P2P controller's
-    recorded maps when asked for; timings: seconds per stage.
+    latents after each step and their x̂₀ predictions, when asked for; timings: seconds per stage.
     """
 
     rgb: np.ndarray
@@ -71,7 +70,6 @@ class EditResult:
     timings: dict[str, float]
     intermediates: np.ndarray | None = None
     predicted_x0: np.ndarray | None = None
-    attention: dict[tuple[int, str], dict[str, torch.Tensor]] | None = field(default=None, repr=False)
 
     def views(self, seed_index: int = 0, target_index: int = 0) -> Views:
         """The edited views of one seed and one target, on the input rig."""
@@ -281,16 +279,14 @@ class MVDreamEditor:
 
     @torch.inference_mode()
     def run(self, views: Views, masks: np.ndarray, source: str, targets: str | Sequence[str],
-            seeds: int | Sequence[int] | None = None, return_intermediates: bool = False,
-            record_attention: bool = False) -> EditResult:
+            seeds: int | Sequence[int] | None = None, return_intermediates: bool = False) -> EditResult:
         """Edit ``views`` for every seed and every (mask, target) pair in one batched pass.
 
         ``masks``: (N,H,W) or (R,N,H,W) bool, one mask set per target region; ``targets``: one prompt per
         region (a single prompt or mask set is broadcast). ``seeds``: one or several inversion seeds.
-        ``record_attention`` keeps P2P's attention maps (slow, explicit path; for inspection and tests).
         The three stages are public: :meth:`prepare`, :meth:`step` (once per step), :meth:`decode`.
         """
-        state = self.prepare(views, masks, source, targets, seeds, return_intermediates, record_attention)
+        state = self.prepare(views, masks, source, targets, seeds, return_intermediates)
         t = time.perf_counter()
         ctrl = state.controller
         with attention_controller(self.unet, ctrl) if ctrl is not None else contextlib.nullcontext():
@@ -302,8 +298,7 @@ class MVDreamEditor:
 
     @torch.inference_mode()
     def prepare(self, views: Views, masks: np.ndarray, source: str, targets: str | Sequence[str],
-                seeds: int | Sequence[int] | None = None, return_intermediates: bool = False,
-                record_attention: bool = False) -> "EditState":
+                seeds: int | Sequence[int] | None = None, return_intermediates: bool = False) -> "EditState":
         """Steps 1–3 of the edit: check the inputs, encode views (x₀) and prompts, build the batch's
         conditioning, masks and P2P controller, and draw the inversion's start x̃_{t_1} (eq. 6)."""
         t_start = time.perf_counter()
@@ -360,7 +355,7 @@ class MVDreamEditor:
             views=views, masks=masks_np, targets=tuple(targets), seeds=tuple(seed_list), layout=layout,
             schedule=sched, x0=x0, noise=noise, x=x, context=emb[prompt_index], camera=self.camera(views)[v_i],
             blender=blender, latent_mask=lat_mask[None, :, :, None], guidance=guid,
-            controller=self._controller(layout, source, targets, len(sched), record_attention),
+            controller=self._controller(layout, source, targets, len(sched)),
             return_intermediates=return_intermediates, timings=timings, started=t_start)
 
     @torch.inference_mode()
@@ -404,14 +399,12 @@ class MVDreamEditor:
         timings = dict(state.timings)
         timings["decode"] = time.perf_counter() - t
         timings["total"] = time.perf_counter() - state.started
-        ctrl = state.controller
         return EditResult(
             rgb=rgb, alpha=alpha, decoded=edited, reconstruction=rec,
             latents=x[:, 1:].cpu().numpy(), source_latents=x[:, 0].cpu().numpy(), input_latents=x0.cpu().numpy(),
             rig=views.rig, seeds=state.seeds, targets=state.targets, timings=timings,
             intermediates=np.stack(state.intermediates) if state.return_intermediates else None,
             predicted_x0=np.stack(state.predicted_x0) if state.return_intermediates else None,
-            attention=ctrl.records if (ctrl is not None and ctrl.record) else None,
         )
 
     # -- helpers -------------------------------------------------------------------------------------------
@@ -427,14 +420,14 @@ class MVDreamEditor:
                              f"region, got {np.asarray(masks).shape}")
         return m
 
-    def _controller(self, layout: BatchLayout, source: str, targets: Sequence[str], n_steps: int,
-                    record: bool) -> P2PController | None:
+    def _controller(self, layout: BatchLayout, source: str, targets: Sequence[str],
+                    n_steps: int) -> P2PController | None:
         cfg = self.config
         if cfg.p2p == "none":
             return None
         edits = [token_edit(self.tokenizer, source, tgt, cfg.p2p, self.prompt_length) for tgt in targets]
         return P2PController(layout, edits, n_steps, cfg.cross_replace, cfg.self_replace, cfg.self_max_tokens,
-                             device=self.device, record=record)
+                             device=self.device)
 
     def _to_view_size(self, rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
         if rgb.shape[1:3] == tuple(size):
