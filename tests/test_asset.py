@@ -11,7 +11,7 @@ import trimesh
 from PIL import Image
 
 from conftest import BUNDLED, CHARACTER, COW, DUCK
-from preditor3d.asset import (DEFAULT_ALBEDO, Asset, MeshError, Part, asset_from_parts, linear_to_srgb, load_asset,
+from preditor3d.asset import (DEFAULT_ALBEDO, MeshError, Part, asset_from_parts, linear_to_srgb, load_asset,
                               srgb_to_linear, vertex_colors_for_gltf, write_scene)
 from preditor3d.cameras import Camera, Rig
 from preditor3d.render import render

@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import trimesh
 from scipy import ndimage
 
-from preditor3d.asset import Part, asset_from_parts
 from preditor3d.cameras import four_view_rig
 from preditor3d.render import render
 from preditor3d.segment import DETECTORS, ChangeDetector, GivenRegions

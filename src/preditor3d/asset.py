@@ -118,7 +118,6 @@ def _part_colors(mesh: trimesh.Trimesh, gltf: bool) -> tuple[np.ndarray, np.ndar
     nf = len(faces)
     # Constant colours and missing UVs are read-only broadcast views (no memory per face): on a
     # multi-million-face part these would otherwise be hundreds of MB of identical values.
-    ones = np.broadcast_to(np.float32(1.0), (nf, 3, 3))
     no_uv = np.broadcast_to(np.float32(0.0), (nf, 3, 2))
     visual = mesh.visual
     vertex_linear = None
