@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import os
 import resource
 import sys
 import tempfile
@@ -65,7 +66,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--merges", nargs="+", default=["none", "copy", "average"])
     p.add_argument("--all", action="store_true", help="every standard case, not the 5-case subset")
     p.add_argument("--json", help="also write all rows to this JSON file")
+    p.add_argument("--hugepages", action="store_true",
+                   help="leave numpy's hugepage madvise on in the child processes (default: "
+                        "NUMPY_MADVISE_HUGEPAGE=0, as the command-line entry sets it)")
     args = p.parse_args(argv)
+    # The children are fresh interpreters (spawn): they import numpy after reading this.
+    os.environ["NUMPY_MADVISE_HUGEPAGE"] = "1" if args.hugepages else os.environ.get("NUMPY_MADVISE_HUGEPAGE", "0")
 
     from preditor3d.evaluate.report import ablation_table
     from preditor3d.evaluate.runner import CaseScore

@@ -13,6 +13,8 @@ from __future__ import annotations
 from ._signals import install_signal_handlers
 
 install_signal_handlers()  # first: Ctrl-C during the imports below must not be lost
+import os  # noqa: E402
+os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")  # before numpy: with huge pages big new arrays fault slowly
 
 import argparse  # noqa: E402
 import json  # noqa: E402

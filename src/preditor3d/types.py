@@ -200,6 +200,8 @@ class Field:
     sdf (A,A,A) float32: signed distance in unit-frame units, negative inside, clipped to ±trunc.
     color (A,A,A,3) float32 in [0,1]: surface colour, meaningful where |sdf| < trunc.
     features: optional (A,A,A,F) float32 channels for learned backends (GTR's F=40).
+    Stages that only need a sub-box read it with :meth:`sdf_in` / :meth:`color_in`, which subclasses that
+    hold their arrays lazily (:class:`PatchedField`, the original's sparse colour) answer without A³ work.
     """
 
     spec: GridSpec
@@ -229,6 +231,77 @@ class Field:
     def band(self) -> np.ndarray:
         """(A,A,A) bool: voxels inside the truncation band, where distances are exact."""
         return np.abs(self.sdf) < self.trunc
+
+    def sdf_in(self, box: tuple[slice, slice, slice]) -> np.ndarray:
+        """The signed distance over a sub-box (read only: may be a view into the field's arrays)."""
+        return self.sdf[box]
+
+    def color_in(self, box: tuple[slice, slice, slice]) -> np.ndarray:
+        """The colour over a sub-box (read only: may be a view into the field's arrays)."""
+        return self.color[box]
+
+
+def _overlap(outer: tuple[slice, ...], inner: tuple[slice, ...]
+             ) -> tuple[tuple[slice, ...], tuple[slice, ...]] | None:
+    """Where box ``inner`` meets box ``outer``: that part as slices relative to each (None if apart)."""
+    lo = [max(a.start, b.start) for a, b in zip(outer, inner)]
+    hi = [min(a.stop, b.stop) for a, b in zip(outer, inner)]
+    if any(x >= y for x, y in zip(lo, hi)):
+        return None
+    return (tuple(slice(x - a.start, y - a.start) for x, y, a in zip(lo, hi, outer)),
+            tuple(slice(x - b.start, y - b.start) for x, y, b in zip(lo, hi, inner)))
+
+
+class PatchedField(Field):
+    """A :class:`Field` equal to ``base`` outside the voxel box ``box`` and to ``patch_sdf`` /
+    ``patch_color`` inside it: an edit stored without A³ copies. Reads of sub-boxes (:meth:`sdf_in`,
+    :meth:`color_in`) never build dense arrays; ``sdf`` and ``color`` are built (once) on first use."""
+
+    def __init__(self, base: Field, box: tuple[slice, slice, slice], patch_sdf: np.ndarray,
+                 patch_color: np.ndarray) -> None:
+        box = tuple(slice(int(sl.start), int(sl.stop)) for sl in box)
+        shape = tuple(sl.stop - sl.start for sl in box)
+        if patch_sdf.shape != shape or patch_color.shape != shape + (3,):
+            raise ValueError(f"patch must be {shape} (+3 for colour), got {patch_sdf.shape} and {patch_color.shape}")
+        for name, value in (("spec", base.spec), ("trunc", base.trunc), ("features", None), ("base", base),
+                            ("box", box), ("patch_sdf", patch_sdf), ("patch_color", patch_color)):
+            object.__setattr__(self, name, value)
+
+    def __repr__(self) -> str:
+        return f"PatchedField(spec={self.spec!r}, trunc={self.trunc!r}, box={self.box!r})"
+
+    @cached_property
+    def sdf(self) -> np.ndarray:  # type: ignore[override]
+        out = np.array(self.base.sdf, copy=True)
+        out[self.box] = self.patch_sdf
+        return out
+
+    @cached_property
+    def color(self) -> np.ndarray:  # type: ignore[override]
+        out = np.array(self.base.color, copy=True)
+        out[self.box] = self.patch_color
+        return out
+
+    def _read(self, box: tuple[slice, slice, slice], patch: np.ndarray, base_read) -> np.ndarray:
+        inner = _overlap(self.box, box)
+        if inner is None:
+            return base_read(box)
+        in_patch, in_box = inner
+        if all(sl.start == 0 and sl.stop == b.stop - b.start for sl, b in zip(in_box, box)):
+            return patch[in_patch]  # the box lies inside the patch
+        out = np.array(base_read(box), copy=True)
+        out[in_box] = patch[in_patch]
+        return out
+
+    def sdf_in(self, box: tuple[slice, slice, slice]) -> np.ndarray:
+        if "sdf" in self.__dict__:
+            return self.sdf[box]
+        return self._read(box, self.patch_sdf, self.base.sdf_in)
+
+    def color_in(self, box: tuple[slice, slice, slice]) -> np.ndarray:
+        if "color" in self.__dict__:
+            return self.color[box]
+        return self._read(box, self.patch_color, self.base.color_in)
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ import numpy as np
 from scipy import ndimage
 
 from .cameras import Rig
-from .types import Field, GridSpec
+from .types import Field, GridSpec, PatchedField
 
 
 @dataclass(frozen=True)
@@ -42,6 +42,14 @@ class Projection:
             r += (np.arange(n, dtype=np.int64) * (height * width))[:, None]
             hit = self._pixels[(height, width)] = r
         return hit
+
+    def subset(self, keep: np.ndarray) -> Projection:
+        """The projections of the points selected by ``keep`` (bool or indices over P); the pixel
+        indices already computed come along."""
+        out = Projection(self.row[:, keep], self.col[:, keep], self.inside[:, keep], self.depth[:, keep])
+        for size, pixel in self._pixels.items():
+            out._pixels[size] = pixel[:, keep]
+        return out
 
     def lookup(self, images: np.ndarray, fill=0) -> np.ndarray:
         """Per-view values of (N,H,W[,C]) images at the projections; ``fill`` where outside the image."""
@@ -73,7 +81,7 @@ def project(points: np.ndarray, rig: Rig, margin: float = 0.0) -> Projection:
 
 
 def _subset(proj: Projection, keep: np.ndarray) -> Projection:
-    return Projection(proj.row[:, keep], proj.col[:, keep], proj.inside[:, keep], proj.depth[:, keep])
+    return proj.subset(keep)
 
 
 def _grow_masks(masks: np.ndarray | None, px: int) -> np.ndarray | None:
@@ -101,6 +109,7 @@ def hull_candidates(spec: GridSpec, rig: Rig, any_masks: np.ndarray | None = Non
     sizes = [b for b in (4 * coarse, coarse) if 1 < b < a]
     bidx = np.zeros((1, 3), dtype=np.int64)
     parent = a  # blocks of the previous level (the whole grid at first)
+    block_maps = _block_maps(within, sizes) if within is not None else {}
     for b in sizes:
         # The children of the kept blocks, as blocks of size b.
         r = -(-parent // b)
@@ -108,10 +117,7 @@ def hull_candidates(spec: GridSpec, rig: Rig, any_masks: np.ndarray | None = Non
         bidx = (bidx[:, None, :] * (parent // b) + off[None]).reshape(-1, 3)
         bidx = bidx[np.all(bidx * b < a, axis=1)]
         if within is not None:
-            nb = -(-a // b)
-            padded = within if nb * b == a else np.pad(within, [(0, nb * b - a)] * 3)
-            blocks = padded.reshape(nb, b, nb, b, nb, b).any(axis=(1, 3, 5))
-            bidx = bidx[blocks[tuple(bidx.T)]]
+            bidx = bidx[block_maps[b][tuple(bidx.T)]]
         if len(bidx) == 0:
             return (empty, None) if return_projection else empty
         bh = spec.voxel_size * b
@@ -137,6 +143,36 @@ def hull_candidates(spec: GridSpec, rig: Rig, any_masks: np.ndarray | None = Non
     if return_projection:
         return flat[fine], _subset(proj, fine)
     return flat[fine]
+
+
+def _block_any(mask: np.ndarray, b: int) -> np.ndarray:
+    """(⌈n/b⌉,)*3 bool: which b³ blocks of a cubic bool grid (n³) hold a True voxel (the grid padded with
+    False up to whole blocks). Axis by axis; along the contiguous last axis a block of 2, 4 or 8 bools is
+    read as one integer."""
+    n = mask.shape[0]
+    nb = -(-n // b)
+    m = mask if nb * b == n else np.pad(mask, [(0, nb * b - n)] * 3)
+    if b in (2, 4, 8):
+        m = np.ascontiguousarray(m).view(np.dtype(f"u{b}")) != 0  # (N, N, nb)
+    else:
+        m = m.reshape(nb * b, nb * b, nb, b).any(axis=3)
+    m = m.reshape(nb * b, nb, b, nb).any(axis=2)
+    return m.reshape(nb, b, nb, nb).any(axis=1)
+
+
+def _block_maps(within: np.ndarray, sizes: list[int]) -> dict[int, np.ndarray]:
+    """:func:`_block_any` of ``within`` for each block size; a size that a smaller one divides is
+    derived from that one's (smaller) map."""
+    maps: dict[int, np.ndarray] = {}
+    for b in sorted(sizes):
+        finer = [c for c in maps if b % c == 0]
+        if finer:
+            c = max(finer)
+            # Blocks of b are blocks of (b/c)³ blocks of c (padding with False changes nothing).
+            maps[b] = _block_any(maps[c], b // c)
+        else:
+            maps[b] = _block_any(within, b)
+    return maps
 
 
 def _test(proj: Projection, any_masks: np.ndarray | None, all_masks: np.ndarray | None) -> np.ndarray:
@@ -216,6 +252,8 @@ def edited_box(field: Field, base: Field) -> tuple[slice, slice, slice] | None:
     when nothing was recorded, None when the two are the same field or nothing differs)."""
     if field is base:
         return None
+    if isinstance(field, PatchedField) and field.base is base:
+        return field.box
     hit = field.cache.get("edited_from")
     if hit is not None and hit[0] is base:
         return hit[1]

@@ -14,7 +14,7 @@ from scipy import ndimage
 
 from ..asset import Asset, Part, vertex_colors_for_gltf
 from ..fields import bounding_box
-from ..types import Field, Mask3D
+from ..types import Field, Mask3D, PatchedField
 from .marching import marching_cubes
 
 
@@ -29,16 +29,26 @@ def changed_region(merged: Field, original: Field, margin_voxels: int = 2, tol: 
     spec = merged.spec
     diff = np.zeros(spec.shape, dtype=bool)
     box = bounding_box(where) if where is not None else tuple(slice(0, spec.resolution) for _ in range(3))
+    if box is not None and merged is original:
+        box = None
+    if box is not None and isinstance(merged, PatchedField) and merged.base is original:
+        box = _intersect(box, merged.box)  # outside its box a patched field is the original, bit for bit
     if box is not None:
-        m, o = merged.sdf[box], original.sdf[box]
+        m, o = merged.sdf_in(box), original.sdf_in(box)
         sub = np.abs(m - o) > tol
         band = (np.abs(m) < merged.trunc) | (np.abs(o) < original.trunc)
-        sub |= band & (np.abs(merged.color[box] - original.color[box]).max(axis=-1) > 1.0 / 255.0)
+        sub |= band & (np.abs(merged.color_in(box) - original.color_in(box)).max(axis=-1) > 1.0 / 255.0)
         diff[box] = sub
     grown = bounding_box(diff, pad=margin_voxels) if margin_voxels > 0 else None
     if grown is not None:
         diff[grown] = ndimage.binary_dilation(diff[grown], iterations=margin_voxels)
     return Mask3D(spec, diff)
+
+
+def _intersect(a: tuple[slice, ...], b: tuple[slice, ...]) -> tuple[slice, ...] | None:
+    """The common part of two boxes (None if they do not meet)."""
+    out = tuple(slice(max(x.start, y.start), min(x.stop, y.stop)) for x, y in zip(a, b))
+    return None if any(sl.start >= sl.stop for sl in out) else out
 
 
 def faces_in(mask: Mask3D, points: np.ndarray) -> np.ndarray:

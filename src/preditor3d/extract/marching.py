@@ -19,7 +19,7 @@ def marching_cubes(field: Field, region: np.ndarray | None = None) -> trimesh.Tr
     box = bounding_box(region if region is not None else field.band, pad=2)
     if box is None:
         return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), process=False)
-    sdf = field.sdf[box]
+    sdf = field.sdf_in(box)
     mask = ndimage.binary_dilation(np.abs(sdf) < field.trunc, iterations=1)
     if region is not None:
         mask &= ndimage.binary_dilation(region[box], iterations=1)
@@ -31,7 +31,9 @@ def marching_cubes(field: Field, region: np.ndarray | None = None) -> trimesh.Tr
     verts = verts + spec.lo + (origin + 0.5) * h
     # scikit-image's default ("descent") orientation already points the faces outward for a field that
     # grows outward.
-    colors = np.clip(trilinear(field.color, spec, verts), 0, 1)
+    # Colours from the box's own colour (the vertices lie at least a voxel inside it, so trilinear reads
+    # stay in it): integer-shifted coordinates give the same weights as on the whole grid.
+    colors = np.clip(trilinear(field.color_in(box), spec, verts, origin=origin), 0, 1)
     mesh = trimesh.Trimesh(verts, faces, process=False)
     mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.round(colors * 255).astype(np.uint8))
     return mesh

@@ -9,11 +9,27 @@ from scipy import ndimage
 from ..types import GridSpec
 
 def dilate_cube(mask: np.ndarray, r: int) -> np.ndarray:
-    """Dilation by a (2r+1)³ cube, as three separable 1D maximum filters (fast on large grids)."""
-    out = mask.view(np.uint8)
-    for axis in range(3):
-        out = ndimage.maximum_filter1d(out, size=2 * r + 1, axis=axis, mode="constant")
-    return out.astype(bool)
+    """Dilation by a (2r+1)³ cube, separably: a 1D maximum filter along the contiguous last axis, then
+    ORs of shifted slices along the other two (whole planes and rows at a time: fast on large grids)."""
+    out = ndimage.maximum_filter1d(np.ascontiguousarray(mask).view(np.uint8), size=2 * r + 1, axis=-1,
+                                   mode="constant").view(bool)
+    for axis in range(mask.ndim - 1):
+        out = _shift_or(out, r, axis)
+    return out
+
+
+def _shift_or(x: np.ndarray, r: int, axis: int) -> np.ndarray:
+    """OR of ``x`` shifted by −r…r along ``axis`` (False beyond the border)."""
+    out = x.copy()
+    n = x.shape[axis]
+
+    def part(a: int, b: int) -> tuple[slice, ...]:
+        return tuple(slice(a, b) if k == axis else slice(None) for k in range(x.ndim))
+
+    for d in range(1, min(r, n - 1) + 1):
+        np.logical_or(out[part(d, n)], x[part(0, n - d)], out=out[part(d, n)])
+        np.logical_or(out[part(0, n - d)], x[part(d, n)], out=out[part(0, n - d)])
+    return out
 
 
 def bounding_box(mask: np.ndarray, pad: int = 0) -> tuple[slice, slice, slice] | None:
@@ -56,9 +72,12 @@ def exterior_of(solid: np.ndarray) -> np.ndarray:
     return lut[labels]
 
 
-def trilinear(grid: np.ndarray, spec, points: np.ndarray) -> np.ndarray:
-    """Interpolate a (A,A,A[,C]) grid at unit-frame points (M,3) (voxel values live at voxel centres)."""
+def trilinear(grid: np.ndarray, spec, points: np.ndarray, origin: np.ndarray | None = None) -> np.ndarray:
+    """Interpolate a (A,A,A[,C]) grid at unit-frame points (M,3) (voxel values live at voxel centres).
+    ``origin`` (3,): ``grid`` is the sub-box of ``spec``'s grid that starts at that voxel index."""
     coords = (np.asarray(points) - spec.lo) / spec.voxel_size - 0.5
+    if origin is not None:
+        coords = coords - np.asarray(origin, dtype=np.float64)
     if grid.ndim == 3:
         return ndimage.map_coordinates(grid, coords.T, order=1, mode="nearest")
     return np.stack([ndimage.map_coordinates(grid[..., c], coords.T, order=1, mode="nearest")

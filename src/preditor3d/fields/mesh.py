@@ -4,7 +4,8 @@ Only voxels within ``trunc_voxels`` of the surface get exact distances (a narrow
 asks); everything else gets ±trunc, with inside/outside from a flood fill of the voxelised surface.
 :func:`band_field` computes the band only and returns a :class:`BandField` (band voxels, their values,
 one bit per voxel of the surface's box for the sign elsewhere); :meth:`BandField.to_field` expands it to
-the dense :class:`~preditor3d.types.Field` that the later stages read, and :mod:`.cache` stores it.
+the :class:`~preditor3d.types.Field` that the later stages read (dense distance, colour kept sparse until
+asked for), and :mod:`.cache` stores it.
 
 1. Lattice samples (every surface point within a voxel of a sample of its own triangle) mark the
    surface voxels; the band is their dilation. All grid work runs in the surface's padded bounding box.
@@ -25,6 +26,7 @@ the dense :class:`~preditor3d.types.Field` that the later stages read, and :mod:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy import ndimage
@@ -63,16 +65,52 @@ class BandField:
         return tuple(slice(lo, lo + n) for lo, n in zip(self.box_lo, self.box_shape))
 
     def to_field(self) -> Field:
-        """The dense :class:`Field` (A³ arrays) that the later stages read."""
+        """The :class:`Field` that the later stages read: dense signed distance; the colour stays sparse
+        (:class:`SparseColorField`) until something asks for the whole A³×3 array."""
         sdf = np.full(self.spec.shape, self.trunc, dtype=np.float32)
         n = int(np.prod(self.box_shape))
         if n:
             inside = np.unpackbits(self.inside, count=n).view(bool).reshape(self.box_shape)
             sdf[self.box][inside] = -np.float32(self.trunc)
         sdf.reshape(-1)[self.index] = self.sdf
+        return SparseColorField(self.spec, sdf, float(self.trunc), self.index, self.color)
+
+
+class SparseColorField(Field):
+    """A :class:`Field` whose colour is held on the band only (white elsewhere): sub-box reads
+    (:meth:`color_in`) never build the A³×3 array; ``color`` builds it (once) on first use."""
+
+    def __init__(self, spec: GridSpec, sdf: np.ndarray, trunc: float, index: np.ndarray, values: np.ndarray) -> None:
+        for name, value in (("spec", spec), ("sdf", sdf), ("trunc", trunc), ("features", None),
+                            ("band_index", index), ("band_color", values)):
+            object.__setattr__(self, name, value)
+        if sdf.shape != spec.shape:
+            raise ValueError(f"sdf must be {spec.shape}, got {sdf.shape}")
+
+    @cached_property
+    def color(self) -> np.ndarray:  # type: ignore[override]
         color = np.ones(self.spec.shape + (3,), dtype=np.float32)
-        color.reshape(-1, 3)[self.index] = self.color
-        return Field(spec=self.spec, sdf=sdf, color=color, trunc=float(self.trunc))
+        color.reshape(-1, 3)[self.band_index] = self.band_color
+        return color
+
+    def color_in(self, box: tuple[slice, slice, slice]) -> np.ndarray:
+        if "color" in self.__dict__:
+            return self.color[box]
+        shape = tuple(sl.stop - sl.start for sl in box)
+        out = np.ones(shape + (3,), dtype=np.float32)
+        if not all(shape):
+            return out
+        # The band's indices are sorted (C order): only those between the box's first and last voxel.
+        first = np.ravel_multi_index(tuple(sl.start for sl in box), self.spec.shape)
+        last = np.ravel_multi_index(tuple(sl.stop - 1 for sl in box), self.spec.shape)
+        a, b = np.searchsorted(self.band_index, [first, last + 1])
+        idx = np.unravel_index(self.band_index[a:b], self.spec.shape)
+        local = tuple(i - sl.start for i, sl in zip(idx, box))
+        ok = np.ones(b - a, dtype=bool)
+        for i, n in zip(local, shape):
+            ok &= (i >= 0) & (i < n)
+        out[tuple(i[ok] for i in local)] = self.band_color[a:b][ok]
+        return out
 
 
 def enclosed_outside(solid: np.ndarray, spec: GridSpec, vertices: np.ndarray, faces: np.ndarray,

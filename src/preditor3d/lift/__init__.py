@@ -92,7 +92,7 @@ def lift_geometry_change(field_i: Field, field_e: Field, regions_i: np.ndarray, 
     box = edited_box(field_e, field_i)
     if box is None:
         return m_i, m_e
-    occ_i, occ_e = field_i.sdf[box] < 0, field_e.sdf[box] < 0
+    occ_i, occ_e = field_i.sdf_in(box) < 0, field_e.sdf_in(box) < 0
     out = []
     for mask, change, regions in ((m_i, occ_i & ~occ_e, regions_i), (m_e, occ_e & ~occ_i, regions_e)):
         local = np.unravel_index(np.flatnonzero(change), change.shape)

@@ -25,7 +25,7 @@ from typing import Literal, NamedTuple
 import numpy as np
 
 from ..fields import bounding_box, dilate_local
-from ..types import Field, Mask3D
+from ..types import Field, Mask3D, PatchedField
 
 MergeMode = Literal["none", "copy", "average"]
 MODES: tuple[str, ...] = ("none", "copy", "average")
@@ -59,8 +59,9 @@ class Merged(NamedTuple):
 
 
 def merge(original: Field, edited: Field, m_i: Mask3D, m_e: Mask3D, config: MergeConfig = MergeConfig()) -> Merged:
-    """Alg. 1. Inputs are left untouched; the result is a new :class:`Field` on the same grid, with the
-    voxels it wrote."""
+    """Alg. 1. Inputs are left untouched; the result is a :class:`Field` on the same grid — the original
+    plus the box of the voxels it wrote (a :class:`PatchedField`; no A³ copy), the original itself when
+    nothing is written — with the voxels it wrote."""
     if original.spec != edited.spec or m_i.spec != original.spec or m_e.spec != original.spec:
         raise ValueError("fields and masks must share one grid (GridSpec)")
     if config.mode == "none":
@@ -68,16 +69,14 @@ def merge(original: Field, edited: Field, m_i: Mask3D, m_e: Mask3D, config: Merg
     grow = config.dilation if config.mode == "average" else 0
     n_full = dilate_local(m_e.data, grow) if grow > 0 and m_e.data.any() else m_e.data  # N of line 3, once
     written = m_i.data | n_full
-    sdf = original.sdf.copy()
-    color = original.color.copy()
     box = bounding_box(written)
-    if box is None:  # nothing to merge
-        return Merged(Field(spec=original.spec, sdf=sdf, color=color, trunc=original.trunc),
-                      Mask3D(original.spec, written))
-    # Every line of Alg. 1 touches only voxels in the masks' bounding box (grown by d): work there.
+    if box is None:  # nothing to merge: the original itself (fields are never mutated)
+        return Merged(original, Mask3D(original.spec, written))
+    # Every line of Alg. 1 touches only voxels in the masks' bounding box (grown by d): work there. The
+    # result is the original plus that box (no A³ copies).
     mi, me = m_i.data[box], m_e.data[box]
-    s, c = sdf[box], color[box]
-    es, ec = edited.sdf[box], edited.color[box]
+    s, c = np.array(original.sdf_in(box), copy=True), np.array(original.color_in(box), copy=True)
+    es, ec = edited.sdf_in(box), edited.color_in(box)
     # 1: V_i[M_i] ← ∅ (empty space; colour is irrelevant there)
     s[mi] = original.trunc
     # 2: V_i[M_e] ← V_e[M_e]
@@ -96,4 +95,4 @@ def merge(original: Field, edited: Field, m_i: Mask3D, m_e: Mask3D, config: Merg
         near_e = (np.abs(esk) < edited.trunc)[:, None]
         ck = c[k]
         c[k] = np.where(near_i & near_e, t * ck + (1 - t) * eck, np.where(near_e, eck, ck))
-    return Merged(Field(spec=original.spec, sdf=sdf, color=color, trunc=original.trunc), Mask3D(original.spec, written))
+    return Merged(PatchedField(original, box, s, c), Mask3D(original.spec, written))

@@ -26,8 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from ..types import Field, GridSpec, Views
-from ..voxels import Projection, depth_voxel, field_depth, hull_candidates, mark_edited, project, visibility
+from ..types import Field, GridSpec, PatchedField, Views
+from ..voxels import depth_voxel, field_depth, hull_candidates, mark_edited, project, visibility
 
 
 @dataclass
@@ -67,7 +67,7 @@ class CarveReconstructor:
         cand = cand[touch]
         if len(cand) == 0:
             return original
-        proj = Projection(proj.row[:, touch], proj.col[:, touch], proj.inside[:, touch], proj.depth[:, touch])
+        proj = proj.subset(touch)
 
         # --- carving rules 1–3 --------------------------------------------------------------------
         cover = proj.lookup(edited.silhouette, fill=True)  # off-image views do not carve
@@ -86,26 +86,36 @@ class CarveReconstructor:
         # (cover.all excludes rule 1 for new voxels.)
         occ_e = np.where(occ_o, ~(empty_bg | empty_ray), cover.all(axis=0) & ~empty_ray & new_seen & grown)
 
-        sdf = original.sdf.copy()
-        color = original.color.copy()
         flip = cand[occ_e != occ_o]
-        zone = self._resample_sdf(sdf, original, cand, occ_e, flip) if len(flip) else None
-        result = Field(spec=spec, sdf=sdf, color=color, trunc=original.trunc)
+        zone_box = self._zone_box(spec, original.trunc, flip) if len(flip) else None
+        # Everything written lies in the box of T and of the re-distanced zone; one voxel more holds the
+        # neighbours the colour's gradient reads. Field_e is Field_i plus that box (no A³ copies).
+        box = bounding_box_of(spec, cand, None if zone_box is None else (zone_box, None), pad=1)
+        sdf = np.array(original.sdf_in(box), copy=True)
+        zone = self._resample_sdf(sdf, box, original, cand, occ_e, flip, zone_box) if len(flip) else None
+        result = PatchedField(original, box, sdf, np.array(original.color_in(box), copy=True))
         self._recolor(result, original, edited, cand, tol, zone)
-        # Everything written lies in the box of T and of the re-distanced zone.
-        box = bounding_box_of(spec, cand, zone)
         return mark_edited(result, original, box)
 
-    def _resample_sdf(self, sdf: np.ndarray, original: Field, cand: np.ndarray, occ_e: np.ndarray,
-                      flip: np.ndarray) -> tuple[tuple[slice, slice, slice], np.ndarray]:
-        """Signed distance from the new occupancy, written where it can differ from the original; returns
-        that zone as (box, bool array over the box)."""
+    @staticmethod
+    def _zone_box(spec: GridSpec, trunc: float, flip: np.ndarray) -> tuple[slice, slice, slice]:
+        """The box in which the signed distance is recomputed around the flipped voxels."""
+        r = int(np.ceil(trunc / spec.voxel_size)) + 2
+        idx = np.unravel_index(flip, spec.shape)
+        lo = [max(int(i.min()) - 2 * r, 0) for i in idx]
+        hi = [min(int(i.max()) + 2 * r + 1, spec.resolution) for i in idx]
+        return tuple(slice(a, b) for a, b in zip(lo, hi))
+
+    def _resample_sdf(self, patch: np.ndarray, patch_box: tuple[slice, slice, slice], original: Field,
+                      cand: np.ndarray, occ_e: np.ndarray, flip: np.ndarray, box: tuple[slice, slice, slice]
+                      ) -> tuple[tuple[slice, slice, slice], np.ndarray]:
+        """Signed distance from the new occupancy, written (into ``patch``, the sdf over ``patch_box``)
+        where it can differ from the original; returns that zone as (box, bool array over the box)."""
         spec, h, trunc = original.spec, original.spec.voxel_size, original.trunc
         r = int(np.ceil(trunc / h)) + 2
         idx = np.stack(np.unravel_index(flip, spec.shape), axis=1)
-        lo = np.maximum(idx.min(axis=0) - 2 * r, 0)
-        hi = np.minimum(idx.max(axis=0) + 2 * r + 1, spec.resolution)
-        box = tuple(slice(a, b) for a, b in zip(lo, hi))
+        lo = np.array([sl.start for sl in box])
+        hi = np.array([sl.stop for sl in box])
         occ = original.sdf[box] < 0
         cidx = np.stack(np.unravel_index(cand, spec.shape), axis=1) - lo
         inb = np.all((cidx >= 0) & (cidx < (hi - lo)), axis=1)
@@ -119,13 +129,14 @@ class CarveReconstructor:
         fidx = idx - lo
         zone[tuple(fidx.T)] = True
         zone = ndimage.binary_dilation(zone, iterations=r)
-        sub = sdf[box]
+        sub = patch[tuple(slice(sl.start - p.start, sl.stop - p.start) for sl, p in zip(box, patch_box))]
         sub[zone] = np.clip(local[zone], -trunc, trunc).astype(np.float32)
         return box, zone
 
-    def _recolor(self, field: Field, original: Field, edited: Views, cand: np.ndarray, tol: float,
+    def _recolor(self, field: PatchedField, original: Field, edited: Views, cand: np.ndarray, tol: float,
                  zone: tuple[tuple[slice, slice, slice], np.ndarray] | None) -> None:
-        """Colour the surface voxels of T from the edited view that sees each most squarely."""
+        """Colour the surface voxels of T from the edited view that sees each most squarely (written into
+        ``field``'s patch, whose box holds T)."""
         spec = field.spec
         near = np.abs(field.sdf.ravel()[cand]) < field.trunc
         vox = cand[near]
@@ -148,8 +159,13 @@ class CarveReconstructor:
         best = np.argmax(score, axis=0)
         seen = np.isfinite(score.max(axis=0))
         rgb = proj.lookup(edited.rgb, fill=1.0)  # (N,P,3)
-        flat_color = field.color.reshape(-1, 3)
-        flat_color[vox[seen]] = rgb[best[seen], np.nonzero(seen)[0]]
+        patch = field.patch_color
+        lo = np.array([sl.start for sl in field.box])
+
+        def at(flat: np.ndarray) -> tuple[np.ndarray, ...]:  # flat grid indices → indices into the patch
+            return tuple(i - o for i, o in zip(np.unravel_index(flat, spec.shape), lo))
+
+        patch[at(vox[seen])] = rgb[best[seen], np.nonzero(seen)[0]]
         # Unseen surface voxels whose surface may have changed (new, or near a carved/filled voxel) take
         # the nearest seen colour; unseen voxels elsewhere keep the original's colour.
         unseen = vox[~seen]
@@ -159,7 +175,7 @@ class CarveReconstructor:
 
             src = vox[seen]
             _, nn = cKDTree(spec.flat_centers(src)).query(spec.flat_centers(unseen))
-            flat_color[unseen] = flat_color[src[nn]]
+            patch[at(unseen)] = patch[at(src[nn])]
 
 
 def _gradient_at(sdf: np.ndarray, flat: np.ndarray) -> np.ndarray:
@@ -188,9 +204,10 @@ def _in_zone(spec: GridSpec, flat: np.ndarray, zone: tuple[tuple[slice, slice, s
     return out
 
 
-def bounding_box_of(spec: GridSpec, flat: np.ndarray, zone: tuple[tuple[slice, slice, slice], np.ndarray] | None
-                    ) -> tuple[slice, slice, slice] | None:
-    """The bounding box of flat voxel indices and of a zone's box (None if both are empty)."""
+def bounding_box_of(spec: GridSpec, flat: np.ndarray, zone: tuple[tuple[slice, slice, slice], np.ndarray] | None,
+                    pad: int = 0) -> tuple[slice, slice, slice] | None:
+    """The bounding box of flat voxel indices and of a zone's box, grown by ``pad`` voxels within the grid
+    (None if both are empty)."""
     los, his = [], []
     if len(flat):
         idx = np.unravel_index(flat, spec.shape)
@@ -201,5 +218,5 @@ def bounding_box_of(spec: GridSpec, flat: np.ndarray, zone: tuple[tuple[slice, s
         his.append([sl.stop for sl in zone[0]])
     if not los:
         return None
-    lo, hi = np.min(los, axis=0), np.max(his, axis=0)
+    lo, hi = np.maximum(np.min(los, axis=0) - pad, 0), np.minimum(np.max(his, axis=0) + pad, spec.resolution)
     return tuple(slice(int(x), int(y)) for x, y in zip(lo, hi))
