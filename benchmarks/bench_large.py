@@ -179,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
                          "seconds": timed, "rss_mb": rss, "target_s": target, "target_rss_mb": TARGET_RSS_MB,
                          "pass": bool(timed <= target and rss <= TARGET_RSS_MB)})
 
-    print(f"\n| faces | task | stage | seconds | peak RSS (MB) | target | PASS/MISS |")
+    print("\n| faces | task | stage | seconds | peak RSS (MB) | target | PASS/MISS |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         rss = f"{r['rss_mb']:.0f}" if r["rss_mb"] is not None else ""

@@ -37,7 +37,6 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
 
 def test_lifted_part_mask_matches_the_part(scene):
     asset, rig, views, spec, field, hat_px, hat_field = scene
-    h = spec.voxel_size
     m = lift_region(field, hat_px, rig, depth=views.depth)
     assert isinstance(m, Mask3D) and m.spec == spec and m.data.dtype == bool
     # the hat's voxels: the object and its truncation band (sdf < trunc), where the hat is the nearest part

@@ -26,7 +26,6 @@ from pathlib import Path  # noqa: E402
 EXIT_USAGE = 2
 EXIT_INTERNAL = 1
 MESH_SUFFIXES_OUT = (".glb", ".obj", ".ply")
-MERGE_MODES = ("none", "copy", "average")  # merge.MODES, without importing the merge stage for --help
 
 
 class CliError(Exception):
@@ -81,14 +80,17 @@ def _nonempty(text: str) -> str:
 _SEED_MAX = 2**32 - 1
 
 
-MVDREAM = "mvdream_"  # argparse dest prefix of the MVDreamEditConfig options
+MVDREAM = "mvdream_"  # argparse dest prefixes of the MVDreamEditConfig and MergeConfig options
+MERGE = "merge_"
 
 
 def build_parser() -> argparse.ArgumentParser:
     from . import limits
+    from .config import EditConfig
     from .edit2d.mvdream.config import MVDreamEditConfig
     from .evaluate.config import EvalConfig
-    from .options import Opt, add_options
+    from .merge.config import MODES, MergeConfig
+    from .options import Opt, add_options, default_of
 
     common = OneLineParser(add_help=False)
     common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
@@ -151,18 +153,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "(facebook/sam2.1-hiera-tiny), for --regions grounded")
     e.add_argument("--auto-mask-dilation", type=_int_range(-64, 64), default=8, metavar="PX",
                    help="with --masks auto: grow (or, if negative, shrink) the found masks by this many pixels")
-    e.add_argument("--merge", default="average", choices=("average", "copy", "none"),
-                   help="average: the paper's merge with a blended seam; copy: copy-paste the edited part; "
-                        "none: use the reconstruction of the edited views alone")
-    e.add_argument("--resolution", type=res, default=None,
-                   help="voxels per side of the editing grid: 64 (fast), 128 (default) or 256 (finest)")
-    e.add_argument("--dilation", type=_int_range(0, 32), default=2, help="width in voxels of the blended seam (d)")
-    e.add_argument("--theta", type=_float_range(0.0, 1.0), default=0.5,
-                   help="weight of the original in the seam (θ, 0 to 1)")
-    e.add_argument("--no-keep-original", action="store_true", help="decode the whole object from the grid "
-                   "instead of keeping your original triangles where nothing changed")
-    e.add_argument("--no-cache", action="store_true", help="compute the original's field afresh and store "
-                   "nothing (it is otherwise cached in $PREDITOR3D_CACHE, else $XDG_CACHE_HOME/preditor3d)")
+    add_options(e, MergeConfig, [Opt("mode", flag="--merge"), Opt("dilation", type=_int_range(0, 32)),
+                                 Opt("theta", type=_float_range(0.0, 1.0))], dest_prefix=MERGE)
+    add_options(e, EditConfig, [Opt("resolution", type=res, metavar="A"), "keep_original", "cache"])
     e.add_argument("--json", action="store_true", help="print a JSON summary with per-stage seconds")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -170,7 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Edit a bundled real mesh with a bundled ground-truth edit; writes the "
                                    "edited GLB, before/after pictures and an HTML page.")
     d.add_argument("--out", default="preditor3d-demo", help="output folder")
-    d.add_argument("--resolution", type=res, default=None, help="grid resolution (default 128)")
+    add_options(d, EditConfig, [Opt("resolution", type=res, metavar="A")])
 
     v = sub.add_parser("eval", parents=[common], help="score one edit: CLIP direction metrics, Chamfer, masked PSNR/SSIM",
                        description="Score EDITED against ORIGINAL on a 70-view orbit (in ORIGINAL's frame).")
@@ -197,10 +190,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", default="preditor3d-bench", help="output folder")
     b.add_argument("--meshes", metavar="DIR", help="also make cases from every mesh in this folder (a mesh "
                    "that cannot be used is skipped with a note in the report)")
-    b.add_argument("--resolution", type=res, nargs="+", default=None,
-                   help="grid resolution(s) (default: the edit's, 128)")
-    b.add_argument("--merge", nargs="+", default=list(MERGE_MODES), choices=MERGE_MODES,
-                   help="merge modes to compare")
+    b.add_argument("--resolution", type=res, nargs="+", default=[default_of(EditConfig, "resolution")],
+                   metavar="A", help="grid resolution(s) (default: the edit's)")
+    b.add_argument("--merge", nargs="+", default=list(MODES), choices=MODES, help="merge modes to compare")
     b.add_argument("--regions", nargs="+", default=["change", "given"], choices=("change", "given", "grounded"),
                    help="region backends: change, given (the true 2D regions: an oracle), grounded")
     b.add_argument("--clip-weights", metavar="PATH", help="CLIP weights for the direction metrics")
@@ -325,16 +317,10 @@ def _preflight_edit(args) -> None:
         raise CliError("give both --source and --target (or neither, with --edited-views)")
     _check_prompts(args.source, args.target)
     args.device = _check_device(args.device)
-    limits.check_resolution(args.resolution or _default_resolution())
+    limits.check_resolution(args.resolution)
     needs_mvdream = not args.edited_views
     if needs_mvdream or args.regions == "grounded":
         _preflight_weights(mvdream=needs_mvdream, grounded=args.regions == "grounded", args=args)
-
-
-def _default_resolution() -> int:
-    from .pipeline import DEFAULT_RESOLUTION
-
-    return DEFAULT_RESOLUTION
 
 
 def _preflight_weights(mvdream: bool, grounded: bool, args) -> None:
@@ -376,8 +362,10 @@ def _cmd_edit(args) -> int:
 
     from .asset import load_asset, write_scene
     from .edit2d import EDITORS, ProvidedEditor
-    from .merge import MergeConfig
-    from .pipeline import EditConfig, render_views, run_edit
+    from .config import EditConfig
+    from .merge.config import MergeConfig
+    from .options import from_args
+    from .pipeline import render_views, run_edit
     from .segment import DETECTORS, GivenRegions
     from .viewsio import read_masks, read_views
 
@@ -406,10 +394,7 @@ def _cmd_edit(args) -> int:
     else:
         editor = EDITORS.create("mvdream", weights=args.weights, device=args.device, dtype=args.dtype,
                                 base_weights=args.base_weights, **mvdream)
-    config = EditConfig(resolution=args.resolution or _default_resolution(),
-                        merge=MergeConfig(mode=args.merge, dilation=args.dilation, theta=args.theta),
-                        keep_original=not args.no_keep_original, progress=_progress(args),
-                        cache=not args.no_cache)
+    config = from_args(EditConfig, args, merge=from_args(MergeConfig, args, MERGE), progress=_progress(args))
     result = run_edit(asset, np.asarray(masks), editor, detector, config=config, source=args.source or "",
                       target=args.target or "", original_views=views)
     with stage:
@@ -417,7 +402,7 @@ def _cmd_edit(args) -> int:
     summary = {
         "output": str(out),
         "files": [str(out.parent / p.name) for p in written],
-        "merge": args.merge,
+        "merge": config.merge.mode,
         "resolution": config.resolution,
         "voxel_size_unit_frame": result.field_i.spec.voxel_size,
         "voxels": {"M_i": result.m_i.count, "M_e": result.m_e.count, "decoded": result.decoded_region.count},
@@ -437,7 +422,7 @@ def _cmd_demo(args) -> int:
     from .demo import DEMO_FILES, run_demo
     from .safeio import staged_folder
 
-    limits.check_resolution(args.resolution or _default_resolution())
+    limits.check_resolution(args.resolution)
     out = Path(args.out)
     stage = staged_folder(out, force=args.force, names=DEMO_FILES)
     with stage:
@@ -491,7 +476,6 @@ def _cmd_bench(args) -> int:
     from .evaluate.runner import BENCH_FILES, bench_command
     from .safeio import iter_files, staged_folder
 
-    args.resolution = args.resolution or [_default_resolution()]
     for a in args.resolution:
         limits.check_resolution(a)
     meshes = _need_dir(args.meshes, "--meshes folder")

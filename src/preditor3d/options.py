@@ -102,7 +102,8 @@ def add_options(parser: argparse._ActionsContainer, cls: type, opts: Sequence[Op
         text = (doc + (f"; {o.extra_help}" if o.extra_help else "")).replace("%", "%%")
         if _is_bool(cls, o.field):
             flag = o.flag or ("--no-" if default else "--") + o.field.replace("_", "-")
-            parser.add_argument(flag, dest=dest, action="store_false" if default else "store_true", help=text)
+            parser.add_argument(flag, dest=dest, action="store_false" if default else "store_true",
+                                help=f"{text} (on unless {flag} is given)" if default else text)
             continue
         flag = o.flag or "--" + o.field.replace("_", "-")
         choices = _choices(cls, o.field)

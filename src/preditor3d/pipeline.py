@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import trimesh
@@ -20,34 +20,13 @@ from .edit2d import Editor
 from .extract import assemble
 from .fields.cache import cached_field
 from .lift import lift
-from .merge import MergeConfig, merge
+from .config import DEFAULT_RESOLUTION, EditConfig  # noqa: F401 - re-exported
+from .merge import merge
 from .reconstruct import CarveReconstructor, Reconstructor
 from .render import render
 from ._signals import check_interrupted
 from .segment import ChangeDetector, RegionDetector
 from .types import Field, GridSpec, Mask3D, Regions2D, UserMasks, Views
-
-DEFAULT_RESOLUTION = 128
-
-
-@dataclass(frozen=True)
-class EditConfig:
-    """Options of the core pipeline (the CLI's ``edit`` flags map onto these)."""
-
-    resolution: int = DEFAULT_RESOLUTION
-    """A: voxels per side of the grid that holds the fields (64, 128 or 256)."""
-    merge: MergeConfig = field(default_factory=MergeConfig)
-    """Alg. 1's mode, dilation d and θ."""
-    keep_original: bool = True
-    """Keep the input's own triangles, exactly, wherever the merged field equals the original."""
-    size: int = 256
-    """Pixels per side of the 4 views."""
-    progress: bool = True
-    """Show a progress bar over the stages."""
-    cache: bool = True
-    """Reuse the original's field from the on-disk cache (``$PREDITOR3D_CACHE``, else
-    ``$XDG_CACHE_HOME/preditor3d``) and store it there; False computes it afresh and writes nothing."""
-
 
 @dataclass
 class EditResult:

@@ -6,7 +6,6 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from ..types import GridSpec
 
 def dilate_cube(mask: np.ndarray, r: int) -> np.ndarray:
     """Dilation by a (2r+1)³ cube, separably: a 1D maximum filter along the contiguous last axis, then

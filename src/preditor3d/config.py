@@ -1,0 +1,30 @@
+"""The pipeline's settings (:class:`EditConfig`), importable without the stages' libraries: the command
+line is built from them (:mod:`preditor3d.options`), so each default lives here once."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from .merge.config import MergeConfig
+
+DEFAULT_RESOLUTION = 128
+
+
+@dataclass(frozen=True)
+class EditConfig:
+    """Options of the core pipeline (the CLI's ``edit`` flags map onto these)."""
+
+    resolution: int = DEFAULT_RESOLUTION
+    """A: voxels per side of the editing grid, 64 (fast), 128 or 256 (finest)."""
+    merge: MergeConfig = field(default_factory=MergeConfig)
+    """Alg. 1's mode, dilation d and θ."""
+    keep_original: bool = True
+    """Keep your own triangles, exactly, wherever the merged field equals the original (else the whole
+    object is decoded from the grid)."""
+    size: int = 256
+    """Pixels per side of the 4 views."""
+    progress: bool = True
+    """Show a progress bar over the stages."""
+    cache: bool = True
+    """Reuse the original's field from the on-disk cache ($PREDITOR3D_CACHE, else
+    $XDG_CACHE_HOME/preditor3d) and store it there; off, it is computed afresh and nothing is written."""
