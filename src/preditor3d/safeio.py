@@ -84,10 +84,6 @@ def sweep_stale(folder: Path) -> None:
             shutil.rmtree(e, ignore_errors=True)
 
 
-def _describe(path: Path) -> str:
-    return str(path)
-
-
 # ---------------------------------------------------------------------------------------------- staging
 class StagedOutput:
     """A staging folder that mirrors ``dest`` (a folder); files written under :attr:`dir` appear under
@@ -111,23 +107,23 @@ class StagedOutput:
         """Refuse a destination file that is an input, a folder, or (without force) an existing file."""
         for inp in self.inputs:
             if same_file(target, inp):
-                raise OutputError(f"{self.option} would overwrite the input {_describe(inp)}; choose another "
+                raise OutputError(f"{self.option} would overwrite the input {inp}; choose another "
                                   "output (an input is never overwritten, not even with --force)")
         if target.is_dir():
-            raise OutputError(f"{_describe(target)} is a folder, where {self.option} needs to write a file")
+            raise OutputError(f"{target} is a folder, where {self.option} needs to write a file")
         if (target.exists() or target.is_symlink()) and not self.force:  # a dangling link is a file too
-            raise OutputError(f"{_describe(target)} already exists; pass --force to replace it (preditor3d "
+            raise OutputError(f"{target} already exists; pass --force to replace it (preditor3d "
                               "never overwrites a file it did not create in this run)")
 
     def check_folder(self) -> None:
         """The destination folder can exist or be made, and be written to."""
         if self.dest.exists() and not self.dest.is_dir():
-            raise OutputError(f"cannot write under {_describe(self.dest)} ({self.option}): it is a file, not a folder")
+            raise OutputError(f"cannot write under {self.dest} ({self.option}): it is a file, not a folder")
         anc = _nearest_existing(self.dest)
         if not anc.is_dir():
-            raise OutputError(f"cannot write under {_describe(anc)}: it is a file, not a folder")
+            raise OutputError(f"cannot write under {anc}: it is a file, not a folder")
         if not os.access(anc, os.W_OK | os.X_OK):
-            raise OutputError(f"cannot write to {_describe(anc)}: permission denied")
+            raise OutputError(f"cannot write to {anc}: permission denied")
 
     # -- life cycle -----------------------------------------------------------------------------------
     def __enter__(self) -> "StagedOutput":
@@ -138,7 +134,7 @@ class StagedOutput:
         try:
             (home / name).mkdir()
         except OSError as exc:
-            raise OutputError(f"cannot create files in {_describe(home)} ({self.option}): "
+            raise OutputError(f"cannot create files in {home} ({self.option}): "
                               f"{exc.strerror or exc}") from None
         self.dir = home / name
         return self
@@ -208,7 +204,7 @@ def staged_file(out: Path, *, force: bool = False, inputs: Iterable[Path] = (), 
     st = StagedOutput(out.parent if str(out.parent) else Path("."), force=force, inputs=inputs, option=option)
     st.label = out
     if out.is_dir():
-        raise OutputError(f"{option} {_describe(out)} is a folder; give a file name, e.g. {out / 'edited.glb'}")
+        raise OutputError(f"{option} {out} is a folder; give a file name, e.g. {out / 'edited.glb'}")
     st.check(out)
     st.check_folder()
     return st
