@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from conftest import CHARACTER
 from preditor3d.asset import Part, asset_from_parts, linear_to_srgb
 from preditor3d.cameras import Camera, Rig, four_view_rig
 from preditor3d.render import render
@@ -212,3 +213,26 @@ def test_four_views_of_a_100k_face_mesh():
     assert areas.min() > 0.55 * 128**2 and areas.max() - areas.min() < 0.01 * areas.max()
     expected = linear_to_srgb(np.array([200, 100, 50]) / 255.0)  # in memory, colours are read as glTF's
     np.testing.assert_allclose(v.rgb[v.silhouette], np.broadcast_to(expected, (v.silhouette.sum(), 3)), atol=1e-5)
+
+
+def test_embree_intersector_answers_as_trimesh_does():
+    """The direct Embree scene gives trimesh's RayMeshIntersector's first hits bit for bit (same shift and
+    scale into float32), on a real mesh, for rays from every side."""
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+    from preditor3d.asset import load_asset
+    from preditor3d.cameras import orbit_rig
+    from preditor3d.render import EmbreeIntersector
+
+    asset = load_asset(CHARACTER)
+    mesh = asset.unit_mesh()
+    rays = [cam.rays() for cam in orbit_rig(6, asset.radius, 48)]
+    o = np.concatenate([r[0] for r in rays])
+    d = np.concatenate([r[1] for r in rays])
+    ours = EmbreeIntersector(mesh).intersects_id(o, d)
+    theirs = RayMeshIntersector(mesh).intersects_id(o, d, multiple_hits=False)
+    assert len(ours[0]) > 1000
+    np.testing.assert_array_equal(ours[0], theirs[0])
+    np.testing.assert_array_equal(ours[1], theirs[1])
+    with pytest.raises(ValueError, match="first hits only"):
+        EmbreeIntersector(mesh).intersects_id(o, d, multiple_hits=True)

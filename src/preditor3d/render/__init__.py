@@ -1,6 +1,6 @@
 """Stage 1: render an :class:`~preditor3d.asset.Asset` into views of a rig (CPU, exact ray casting).
 
-Rays through every pixel centre are cast with Embree (``embreex``, through trimesh); each hit gives the
+Rays through every pixel centre are cast with Embree (``embreex``); each hit gives the
 face id, depth along the optical axis, the face normal and, from its barycentric coordinates, the unlit
 albedo from the asset's UV textures, material colours or vertex colours. Background is white.
 """
@@ -15,17 +15,47 @@ from ..cameras import Rig
 from ..types import Views
 
 try:  # Embree is a hard dependency; keep a clear message if the wheel is missing.
-    from trimesh.ray.ray_pyembree import RayMeshIntersector
+    from embreex import rtcore_scene
+    from embreex.mesh_construction import TriangleMesh
 except Exception as exc:  # pragma: no cover - import-time environment problem
-    RayMeshIntersector = None
+    rtcore_scene = None
     _EMBREE_ERROR = exc
 
 
-def intersector(mesh: trimesh.Trimesh):
+class EmbreeIntersector:
+    """First-hit ray queries on a mesh with Embree (embreex), built once.
+
+    The same queries, bit for bit, as trimesh's ``RayMeshIntersector`` (``intersects_id`` with one hit per
+    ray; the scene moved to the mesh's lowest corner and scaled to a diagonal of 100 for float32
+    precision), without its array hashing and copies, which cost a few tenths of a second on
+    multi-million-face meshes.
+    """
+
+    def __init__(self, mesh: trimesh.Trimesh) -> None:
+        if rtcore_scene is None:  # pragma: no cover
+            raise RuntimeError(f"Embree ray casting unavailable ({_EMBREE_ERROR}); pip install embreex")
+        v = np.asarray(mesh.vertices, dtype=np.float64)
+        self.origin = v.min(axis=0) if len(v) else np.zeros(3)
+        diagonal = float(np.linalg.norm(v.max(axis=0) - self.origin)) if len(v) else 0.0
+        self.scale = 100.0 / diagonal if diagonal > 0 else 1.0  # trimesh's: float32 rays near unit size
+        self.scene = rtcore_scene.EmbreeScene()
+        TriangleMesh(scene=self.scene, vertices=((v - self.origin) * self.scale).astype(np.float32),
+                     indices=np.asarray(mesh.faces).astype(np.int32))
+
+    def intersects_id(self, origins: np.ndarray, directions: np.ndarray, multiple_hits: bool = False,
+                      return_locations: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """(face id, ray index) of every ray that hits, its first hit only."""
+        if multiple_hits or return_locations:
+            raise ValueError("EmbreeIntersector answers first hits only (multiple_hits=False, return_locations=False)")
+        o = ((np.asarray(origins, dtype=np.float64) - self.origin) * self.scale).astype(np.float32)
+        tri = np.asarray(self.scene.run(o, np.asarray(directions).astype(np.float32)), dtype=np.int64)
+        ray = np.flatnonzero(tri >= 0)
+        return tri[ray], ray
+
+
+def intersector(mesh: trimesh.Trimesh) -> EmbreeIntersector:
     """A ray intersector for ``mesh`` (Embree BVH)."""
-    if RayMeshIntersector is None:  # pragma: no cover
-        raise RuntimeError(f"Embree ray casting unavailable ({_EMBREE_ERROR}); pip install embreex")
-    return RayMeshIntersector(mesh)
+    return EmbreeIntersector(mesh)
 
 
 def cast(mesh: trimesh.Trimesh, origins: np.ndarray, directions: np.ndarray, ray_engine=None
