@@ -249,15 +249,6 @@ def _check_prompts(source: str | None, target: str | None) -> None:
         raise CliError("--source and --target are the same prompt: there is nothing to edit")
 
 
-def _check_device(device: str) -> str:
-    from .devices import check_device
-
-    try:
-        return check_device(device)
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
-
-
 def _progress(args) -> bool:
     return not (getattr(args, "quiet", False) or getattr(args, "json", False))
 
@@ -305,6 +296,7 @@ def _cmd_render(args) -> int:
 def _preflight_edit(args) -> None:
     """Everything about ``edit`` that can be checked without loading the mesh or a model (< 1 s)."""
     from . import limits
+    from .devices import check_device
 
     if args.masks == "auto":
         if args.regions != "grounded":
@@ -316,7 +308,7 @@ def _preflight_edit(args) -> None:
     if bool(args.source) != bool(args.target):
         raise CliError("give both --source and --target (or neither, with --edited-views)")
     _check_prompts(args.source, args.target)
-    args.device = _check_device(args.device)
+    args.device = check_device(args.device)
     limits.check_resolution(args.resolution)
     needs_mvdream = not args.edited_views
     if needs_mvdream or args.regions == "grounded":
@@ -433,22 +425,20 @@ def _cmd_demo(args) -> int:
 
 def _cmd_eval(args) -> int:
     from . import limits
+    from .devices import check_device
 
     original = _need_file(args.original, "file")
     edited = _need_file(args.edited, "file")
     truth = _need_file(args.truth, "file")
     region_path = _need_file(args.region, "file")
     _check_prompts(args.source, args.target)
-    args.device = _check_device(args.device)
+    args.device = check_device(args.device)
     limits.check_render(args.views, 256, copies=2)
-    if not args.no_clip:
-        from .evaluate.clip import preflight as clip_preflight
-
-        clip_preflight(args.clip_weights)
     clip = None
     if not args.no_clip:
-        from .evaluate.clip import ClipScorer
+        from .evaluate.clip import ClipScorer, preflight as clip_preflight
 
+        clip_preflight(args.clip_weights)  # on disk, before torch is imported
         clip = ClipScorer.from_options(args.clip_weights, device=args.device)
     region = None
     if region_path:

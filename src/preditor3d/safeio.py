@@ -169,13 +169,12 @@ class StagedOutput:
         finals = [self.dest / r for r in rels]
         for f in finals:
             self.check(f)
-        # Held back during the moves: the mask covers this thread only (another thread - BLAS, tqdm's
-        # monitor - may take a process signal and the interpreter would raise here), so the handlers are
-        # swapped too; a signal that came meanwhile is raised again once every file is in place.
+        # Held back during the moves: Python runs signal handlers in the main thread only, so while they
+        # just note the signal, nothing can interrupt the moves there (whichever thread the OS delivered it
+        # to); a signal that came meanwhile is raised again once every file is in place.
         held: list[int] = []
         swap = threading.current_thread() is threading.main_thread()
         previous = {s: signal.signal(s, lambda signum, frame: held.append(signum)) for s in _SIGNALS} if swap else {}
-        old = signal.pthread_sigmask(signal.SIG_BLOCK, _SIGNALS)
         try:
             if not self.dest.exists():
                 self.dest.parent.mkdir(parents=True, exist_ok=True)
@@ -188,7 +187,6 @@ class StagedOutput:
             self._committed = True
             _written.append(self.label)
         finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, old)
             for s, handler in previous.items():
                 signal.signal(s, handler)
         for s in dict.fromkeys(held):
