@@ -129,7 +129,7 @@ def read_views(folder: str | Path, rig: Rig | None = None, frame: Frame | None =
         if img.size != (w, h):
             raise ViewsError(f"{path} is {img.size[0]}×{img.size[1]}, expected {w}×{h}")
         if img.mode in ("RGBA", "LA", "PA") or "transparency" in img.info:
-            arr = _unit_array(img.convert("RGBA") if img.mode not in ("RGBA",) else img)
+            arr = _unit_array(img.convert("RGBA"))
             alpha = arr[..., 3]
             rgb = arr[..., :3] * alpha[..., None] + (1.0 - alpha[..., None])  # composite on white
         else:
@@ -187,7 +187,7 @@ def mask_from_image(img: Image.Image) -> np.ndarray:
                 return alpha > 0.5  # one colour on a transparent layer: the alpha is the mask
             return grey * alpha > 0.5
         return grey > 127 / 255
-    return _unit_array(grey_img if grey_img.mode != "LA" else grey_img.convert("L")) > 127 / 255
+    return _unit_array(grey_img) > 127 / 255  # no alpha here: grey_img is L, 1-bit-as-L, I;16, I or F
 
 
 def read_masks(folder: str | Path, rig: Rig) -> np.ndarray:
