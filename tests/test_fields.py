@@ -441,29 +441,51 @@ def test_surface_samples_are_the_lattice_without_duplicates():
 
 
 @pytest.mark.parametrize("seed", range(6))
-def test_nearest_on_mesh_with_shared_samples_is_exact(seed):
-    """Certified queries through vertex samples carrying all their faces (CSR) equal brute force over
-    every face, for points near and far, with a global or per-point covering bound."""
-    from scipy.spatial import cKDTree
-
-    from preditor3d.fields import face_normals, nearest_on_mesh, surface_samples
+def test_mesh_query_is_exact(seed):
+    """MeshQuery (libigl's AABB tree) equals brute force over every face, for points near and far and on
+    random meshes with degenerate faces; its face and barycentrics reproduce the distance."""
+    from preditor3d.fields import MeshQuery
 
     v, f = _random_mesh(seed)
-    spacing = 0.3 if seed % 2 else 0.08
-    s = surface_samples(v, f, spacing)
+    v = v.astype(np.float64)
     rng = np.random.default_rng(100 + seed)
     p = rng.uniform(-0.7, 0.7, (400, 3))
-    bound = s.cover.max() if seed < 3 else np.full(len(p), s.cover.max())
-    d, face, bary, _ = nearest_on_mesh(p, v, f, face_normals(v, f), cKDTree(s.points), s.faces, k=2,
-                                       spacing=bound, max_k=len(s.points), sample_offsets=s.offsets)
+    d, face, bary, side = MeshQuery(v, f).query(p)
     tri = v[f]
-    pp = np.repeat(p.astype(np.float32), len(f), axis=0)
+    pp = np.repeat(p, len(f), axis=0)
     q, _ = closest_point_on_triangles(pp, *(np.tile(tri[:, i], (len(p), 1)) for i in range(3)))
-    brute = np.linalg.norm(pp - q, axis=1).reshape(len(p), len(f)).min(axis=1)
-    np.testing.assert_allclose(d, brute, rtol=1e-5, atol=1e-6)
-    # The returned face and barycentrics reproduce the distance.
+    per_face = np.linalg.norm(pp - q, axis=1).reshape(len(p), len(f))
+    # Degenerate faces (zero area: segments or points) get the closed-form distance to their edges.
+    degenerate = np.flatnonzero(np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1) == 0)
+    seg = []
+    for i, j in ((0, 1), (1, 2), (2, 0)):
+        a, c = tri[degenerate, i], tri[degenerate, j]
+        den = np.maximum(np.einsum("fc,fc->f", c - a, c - a), 1e-300)
+        t = np.clip(np.einsum("pfc,fc->pf", p[:, None] - a, c - a) / den, 0, 1)
+        seg.append(np.linalg.norm(p[:, None] - (a + t[..., None] * (c - a)), axis=2))
+    per_face[:, degenerate] = np.minimum.reduce(seg)
+    brute = per_face.min(axis=1)
+    np.testing.assert_allclose(d, brute, rtol=1e-9, atol=1e-12)
     q2 = np.einsum("mk,mkc->mc", bary, tri[face])
-    np.testing.assert_allclose(np.linalg.norm(p - q2, axis=1), d, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(p - q2, axis=1), d, rtol=1e-6, atol=1e-9)
+    assert set(np.unique(side)) <= {-1.0, 1.0}
+
+
+def test_mesh_query_side_at_edges_and_vertices_is_the_true_side():
+    """Points whose closest point is an edge or a corner of a cube (split at its UV seams: every face its
+    own vertices) get the side of the surface they are on, from the face that sees them most squarely."""
+    from preditor3d.fields import MeshQuery
+
+    box = trimesh.creation.box()
+    v, f = box.vertices[box.faces].reshape(-1, 3), np.arange(3 * len(box.faces)).reshape(-1, 3)  # unwelded
+    rng = np.random.default_rng(0)
+    # Near corners and edges, inside and outside (the cube is [-0.5, 0.5]³).
+    p = np.concatenate([rng.uniform(0.45, 0.6, (300, 3)) * rng.choice([-1, 1], (300, 3)),
+                        np.c_[rng.uniform(-0.4, 0.4, 200), rng.uniform(0.45, 0.55, (200, 2))]])
+    d, face, bary, side = MeshQuery(v, f).query(p)
+    inside = np.all(np.abs(p) < 0.5, axis=1)
+    np.testing.assert_array_equal(side, np.where(inside, -1.0, 1.0))
+    np.testing.assert_allclose(d, np.abs(box_sdf(p, np.full(3, 0.5))), atol=1e-12)
 
 
 def test_closest_point_regions_are_bit_identical_across_dtypes():

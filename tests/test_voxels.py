@@ -11,13 +11,30 @@ from preditor3d.cameras import Camera, Rig, four_view_rig, orbit_rig
 from preditor3d.fields import from_mesh
 from preditor3d.render import render
 from preditor3d.types import Field, GridSpec
-from preditor3d.voxels import Projection, coarse_field, field_depth, hull_candidates, project, visibility
+from preditor3d.voxels import (Projection, coarse_field, field_depth, hull_candidates, project, project_voxels,
+                              visibility)
+
+
+@pytest.mark.parametrize("resolution", [16, 33])
+def test_project_voxels_is_project_of_the_centres(resolution):
+    """The per-axis-table projection of voxel centres equals projecting the centre points: the same pixel
+    except within float32 rounding of a pixel border, the same depth to rounding."""
+    spec = GridSpec.unit(resolution)
+    rig = four_view_rig(0.9, 48)
+    flat = np.arange(spec.resolution ** 3)
+    a, b = project_voxels(spec, flat, rig), project(spec.flat_centers(flat), rig)
+    np.testing.assert_allclose(a.depth, b.depth, rtol=1e-6, atol=1e-6)
+    uv = np.stack([cam.project(spec.flat_centers(flat))[0] for cam in rig])  # (N,P,2) float64
+    border = (np.abs(uv - np.round(uv)) < 1e-3).any(axis=-1)
+    same = (a.row == b.row) & (a.col == b.col) & (a.inside == b.inside)
+    assert np.all(same | border | ~b.inside)
+    assert np.array_equal(a.inside | border, b.inside | border)
 
 
 def brute_candidates(spec: GridSpec, rig: Rig, any_masks=None, all_masks=None, within=None) -> np.ndarray:
     """Every voxel centre projected at full resolution (no coarse pass), tested by direct indexing."""
     flat = np.arange(spec.resolution**3)
-    proj = project(spec.flat_centers(flat), rig)
+    proj = project_voxels(spec, flat, rig)
     n = len(rig)
     r = np.clip(proj.row, 0, rig.size[0] - 1)
     c = np.clip(proj.col, 0, rig.size[1] - 1)

@@ -36,10 +36,11 @@ class Projection:
         hit = self._pixels.get((height, width))
         if hit is None:
             n = self.row.shape[0]
-            r = np.clip(self.row, 0, height - 1)
+            dtype = np.int32 if n * height * width < 2 ** 31 else np.int64
+            r = np.clip(self.row, 0, height - 1).astype(dtype, copy=False)
             r *= width
             r += np.clip(self.col, 0, width - 1)
-            r += (np.arange(n, dtype=np.int64) * (height * width))[:, None]
+            r += (np.arange(n, dtype=dtype) * (height * width))[:, None]
             hit = self._pixels[(height, width)] = r
         return hit
 
@@ -77,6 +78,52 @@ def project(points: np.ndarray, rig: Rig, margin: float = 0.0) -> Projection:
         col[k], row[k], depth[k] = np.floor(u), np.floor(v), d
         if margin <= 0:
             inside[k] = (d > 0) & (col[k] >= 0) & (col[k] < cam.width) & (row[k] >= 0) & (row[k] < cam.height)
+    return Projection(row, col, inside, depth)
+
+
+def project_voxels(spec: GridSpec, flat: np.ndarray, rig: Rig) -> Projection:
+    """:func:`project` of the centres of voxels given by flat indices, without forming the points: a
+    centre's camera coordinates are sums of per-axis tables (the grid is axis-aligned), a few gathers and
+    adds per voxel and view instead of a matrix product (the same float32 arithmetic up to rounding)."""
+    a = spec.resolution
+    flat = np.asarray(flat)
+    small = a ** 3 < 2 ** 31
+    i, rem = np.divmod(flat.astype(np.int32) if small else flat, a * a)
+    j, k = np.divmod(rem, a)
+    axis = spec.lo + (np.arange(a) + 0.5) * spec.voxel_size
+    n, p = len(rig), len(flat)
+    row, col = np.empty((n, p), dtype=np.int32), np.empty((n, p), dtype=np.int32)
+    inside, depth = np.empty((n, p), dtype=bool), np.empty((n, p), dtype=np.float32)
+    for m, cam in enumerate(rig):
+        w2c = cam.w2c
+
+        def coord(c: int) -> np.ndarray:  # camera coordinate c of every centre
+            t = np.outer(w2c[c, :3], axis).astype(np.float32)
+            out = t[0][i]
+            out += t[1][j]
+            out += t[2][k]
+            out += np.float32(w2c[c, 3])
+            return out
+
+        d = coord(2)
+        np.negative(d, out=d)
+        safe = np.where(np.abs(d) < 1e-12, np.float32(1e-12), d)
+        f = np.float32(cam.focal)
+        u = coord(0)
+        u *= f
+        u /= safe
+        u += np.float32(cam.width / 2.0)
+        v = coord(1)
+        v *= -f
+        v /= safe
+        v += np.float32(cam.height / 2.0)
+        np.floor(u, out=u)
+        np.floor(v, out=v)
+        inside[m] = (d > 0) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+        # Far outside the image the pixel is clamped anyway: keep the integers in range.
+        col[m] = np.clip(u, -1, cam.width)
+        row[m] = np.clip(v, -1, cam.height)
+        depth[m] = d
     return Projection(row, col, inside, depth)
 
 
@@ -133,16 +180,22 @@ def hull_candidates(spec: GridSpec, rig: Rig, any_masks: np.ndarray | None = Non
         parent = b
     # Expand kept blocks to their voxels.
     off = np.stack(np.meshgrid(*(np.arange(parent),) * 3, indexing="ij"), axis=-1).reshape(-1, 3)
-    vox = (bidx[:, None, :] * parent + off[None]).reshape(-1, 3)
-    vox = vox[np.all(vox < a, axis=1)]
-    flat = np.sort(np.ravel_multi_index(tuple(vox.T), spec.shape))
+    if a % parent == 0:  # whole blocks: flat indices by integer arithmetic, in int32 where they fit
+        dtype = np.int32 if a ** 3 < 2 ** 31 else np.int64
+        strides = np.array([a * a, a, 1], dtype=dtype)
+        flat = ((bidx * parent).astype(dtype) @ strides)[:, None] + (off.astype(dtype) @ strides)[None]
+        flat = np.sort(flat.ravel())
+    else:
+        vox = (bidx[:, None, :] * parent + off[None]).reshape(-1, 3)
+        vox = vox[np.all(vox < a, axis=1)]
+        flat = np.sort(np.ravel_multi_index(tuple(vox.T), spec.shape))
     if within is not None:
         flat = flat[within.ravel()[flat]]
-    proj = project(spec.flat_centers(flat), rig)
+    proj = project_voxels(spec, flat, rig)
     fine = _test(proj, any_masks, all_masks)
     if return_projection:
-        return flat[fine], _subset(proj, fine)
-    return flat[fine]
+        return flat[fine].astype(np.int64), _subset(proj, fine)
+    return flat[fine].astype(np.int64)
 
 
 def _block_any(mask: np.ndarray, b: int) -> np.ndarray:
@@ -197,16 +250,55 @@ def depth_voxel(spec: GridSpec, max_resolution: int = DEPTH_RESOLUTION) -> float
 
 def coarse_field(field: Field, max_resolution: int = DEPTH_RESOLUTION) -> Field:
     """The field sampled at every k-th voxel centre so that its resolution is ≤ ``max_resolution``
-    (exact values at those centres; colour is dropped)."""
+    (exact values at those centres; colour is dropped). A patched field is its base's coarse field (made
+    once per base) with the patch's samples written in: no dense copy of the fine field."""
     k = -(-field.spec.resolution // max_resolution)
     if k <= 1:
         return field
+    if isinstance(field, PatchedField):
+        base = field.base.cache.get(("coarse", k))
+        if base is None:
+            base = field.base.cache[("coarse", k)] = coarse_field(field.base, max_resolution)
+        sdf = base.sdf.copy()
+        first = [-(-sl.start // k) * k for sl in field.box]  # the first sampled index in the box, per axis
+        if all(f < sl.stop for f, sl in zip(first, field.box)):
+            src = tuple(slice(f - sl.start, None, k) for f, sl in zip(first, field.box))
+            part = field.patch_sdf[src]
+            sdf[tuple(slice(f // k, f // k + n) for f, n in zip(first, part.shape))] = part
+        return Field(spec=base.spec, sdf=sdf, color=base.color, trunc=field.trunc)
     h = field.spec.voxel_size
     sdf = np.ascontiguousarray(field.sdf[::k, ::k, ::k])
     a = sdf.shape[0]
     lo = field.spec.lo + 0.5 * h - 0.5 * k * h
     spec = GridSpec(a, lo, lo + a * k * h)
     return Field(spec=spec, sdf=sdf, color=np.zeros(spec.shape + (3,), np.float32), trunc=field.trunc)
+
+
+def within_band(field: Field) -> np.ndarray:
+    """(A,A,A) bool: voxels inside the object or its truncation band (sdf < trunc). For a patched field,
+    its base's grid (made once per base) with the patch box written in."""
+    if isinstance(field, PatchedField) and "sdf" not in field.__dict__:
+        base = field.base.cache.get("within_band")
+        if base is None:
+            base = field.base.cache["within_band"] = within_band(field.base)
+        out = base.copy()
+        out[field.box] = field.patch_sdf < field.trunc
+        return out
+    return field.sdf < field.trunc
+
+
+_RAYS: dict = {}
+
+
+def _rays(rig: Rig) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Every camera's pixel rays (origins, directions), kept for the last few rigs seen."""
+    key = rig_key(rig)
+    hit = _RAYS.get(key)
+    if hit is None:
+        if len(_RAYS) >= 4:
+            _RAYS.pop(next(iter(_RAYS)))
+        hit = _RAYS[key] = [cam.rays() for cam in rig]
+    return hit
 
 
 def field_depth(field: Field, rig: Rig) -> np.ndarray:
@@ -225,8 +317,7 @@ def field_depth(field: Field, rig: Rig) -> np.ndarray:
     if len(mesh.faces) == 0:
         return depth.reshape(n, h, w)
     engine = intersector(mesh)
-    for k, cam in enumerate(rig):
-        o, d = cam.rays()
+    for k, (cam, (o, d)) in enumerate(zip(rig, _rays(rig))):
         face, pts = cast(mesh, o, d, engine)
         hit = face >= 0
         depth[k, hit] = (pts[hit] - cam.position) @ (-cam.c2w[:3, 2])

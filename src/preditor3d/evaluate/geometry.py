@@ -25,7 +25,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from ..fields import lattice_samples, nearest_on_mesh
+from ..fields import MeshQuery
 from ..types import Mask3D
 from .config import CHAMFER_SCALE, EDIT3D_POINTS  # noqa: F401 - the conventions, re-exported
 
@@ -220,31 +220,22 @@ def region_chamfer(output_mesh: trimesh.Trimesh, reference_mesh: trimesh.Trimesh
 
 
 # ------------------------------------------- exact point-to-surface distances (the bench's scores)
-#: Lattice spacing of the reference surfaces (unit frame): distances are certified exact.
-SPACING = 0.004
-
-
 @dataclass
 class SurfaceRef:
-    """A reference surface with what exact point-to-surface queries need."""
+    """A reference surface with what exact point-to-surface queries need (its AABB tree, built once)."""
 
     asset: "Asset"
-    tree: cKDTree
-    sample_face: np.ndarray
-    normals: np.ndarray
+    mesh_query: MeshQuery
 
     @staticmethod
     def of(asset: "Asset") -> "SurfaceRef":
-        mesh = asset.unit_mesh()
-        pts, face = lattice_samples(asset.vertices, asset.faces, spacing=SPACING)
-        return SurfaceRef(asset, cKDTree(pts), face, np.asarray(mesh.face_normals))
+        return SurfaceRef(asset, MeshQuery(asset.vertices, asset.faces))
 
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Exact distance to the surface and the sRGB colour at the closest surface point."""
         if len(points) == 0:
             return np.zeros(0), np.zeros((0, 3), np.float32)
-        d, f, b, _ = nearest_on_mesh(points, self.asset.vertices, self.asset.faces, self.normals, self.tree,
-                                     self.sample_face, k=8, spacing=SPACING)
+        d, f, b, _ = self.mesh_query.query(points)
         return d, self.asset.sample_color(f, b)
 
 

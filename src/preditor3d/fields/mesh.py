@@ -11,11 +11,9 @@ asked for), and :mod:`.cache` stores it.
    surface voxels; the band is their dilation. All grid work runs in the surface's padded bounding box.
    Each vertex is one sample carrying all its triangles (:func:`~.queries.surface_samples`): on meshes
    much finer than the grid the samples are just the vertex list, not three copies per triangle.
-2. For each band voxel centre, the nearest samples name candidate triangles; the exact point–triangle
-   distance to each gives the unsigned distance and the closest point (its barycentrics give the colour
-   through :meth:`Asset.sample_color`). Within ¾ voxel of the surface the closest triangle is certified
-   (:func:`~.queries.nearest_on_mesh`: the closest triangle has a sample within √(d² + c²), c its
-   covering radius, taken as the largest among the samples around each voxel).
+2. For each band voxel centre, the exact closest point on the mesh (:class:`~.queries.MeshQuery`,
+   libigl's AABB tree in double precision) gives the unsigned distance, and its face and barycentrics
+   give the colour through :meth:`Asset.sample_color`.
 3. Sign: space connected to the box's border is outside, and so is an enclosed region whose winding
    number is 0 (a sealed cavity; exact, watertight ray-crossing counts, :func:`~.queries.crossing_counts`);
    the rest is inside. Next to the surface the closest triangle's normal decides, except that a face with
@@ -30,12 +28,11 @@ from functools import cached_property
 
 import numpy as np
 from scipy import ndimage
-from scipy.spatial import cKDTree
 
 from ..asset import Asset
 from ..types import Field, GridSpec
 from .grid import _free_components, dilate_cube
-from .queries import face_normals, nearest_on_mesh, surface_samples, winding_numbers
+from .queries import MeshQuery, face_normals, surface_samples, winding_numbers
 
 DEFAULT_TRUNC_VOXELS = 2.0
 
@@ -139,7 +136,7 @@ def band_field(asset: Asset, spec: GridSpec, trunc_voxels: float = DEFAULT_TRUNC
     h = spec.voxel_size
     trunc = float(trunc_voxels * h)
     verts, faces = asset.vertices.astype(np.float32), asset.faces
-    normals = face_normals(verts, faces)
+    normals = face_normals(asset.vertices, faces)
     spacing = h  # every surface point has a sample of its own triangle within one voxel
     samples = surface_samples(verts, faces, spacing)
     a = spec.resolution
@@ -167,24 +164,18 @@ def band_field(asset: Asset, spec: GridSpec, trunc_voxels: float = DEFAULT_TRUNC
     del band
     lidx = np.stack(np.unravel_index(local, shape), axis=1)
     centers = spec.centers(lidx + lo)
-    # Certified exact where marching cubes and the sign need it most (within ¾ voxel of the surface),
-    # with at most 32 samples per point; farther band voxels use the 8 nearest samples' faces. The
-    # certificate's covering radius is local: the largest of the samples' within reach of each voxel.
-    certify = 0.75 * h
-    if in_grid.all():
-        reach = int(np.ceil(np.hypot(certify, spacing) / h + 0.5))
-        cover = np.zeros(shape, dtype=np.float32)
-        np.maximum.at(cover.ravel(), flat_idx, samples.cover.astype(np.float32))
-        cover = ndimage.maximum_filter(cover, size=2 * reach + 1, mode="constant").ravel()[local]
-    else:  # samples off the grid: the global bound
-        cover = float(samples.cover.max())
-    tree = cKDTree(samples.points, balanced_tree=False, compact_nodes=False)
-    dist, face, bary, nsign = nearest_on_mesh(centers, verts, faces, normals, tree, samples.faces,
-                                              spacing=cover, certify_within=certify, max_k=32,
-                                              sample_offsets=samples.offsets)
-    del tree, samples, centers
-
+    # Exact distances for every band voxel (libigl's AABB tree). Voxels at or beyond the truncation whose
+    # sign the flood fill gives hold exactly the off-band value (±trunc, by the inside bit): they leave
+    # the band, and only the rest get faces, colours and normal signs.
+    query = MeshQuery(asset.vertices, faces, normals)
+    dist, face, closest = query.nearest(centers)
     near_flat = near.ravel()[local]
+    keep = (dist < trunc) | near_flat
+    local, lidx, centers, dist, face, closest, near_flat = (x[keep] for x in (local, lidx, centers, dist, face,
+                                                                              closest, near_flat))
+    face, bary, nsign = query.resolve(centers, dist, face, closest)
+    del samples, centers, closest
+
     out_flat = outside.ravel()[local]
     # Next to the surface the closest face's normal decides, unless no outside space is around: a face
     # buried inside the union of overlapping parts has solid on both sides, so its "outside" is inside.

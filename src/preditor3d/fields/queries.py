@@ -1,10 +1,12 @@
-"""Exact queries on a triangle mesh: closest points (certified by surface samples) and ray crossing counts.
+"""Exact queries on a triangle mesh: closest points and ray crossing counts.
 
 Nothing here knows about grids: points in, distances, faces, barycentrics or crossing counts out.
 
+* :class:`MeshQuery` / :func:`closest_on_mesh` — the exact closest point on a mesh (libigl's AABB tree),
+  with a face choice at edges and vertices that gives the right side of the surface.
 * :func:`closest_point_on_triangles` — the closest point on each of many triangles (Voronoi regions).
-* :func:`surface_samples` / :func:`lattice_samples` — samples that cover every triangle within a spacing;
-  they make :func:`nearest_on_mesh` *certified exact* (see its docstring).
+* :func:`surface_samples` / :func:`lattice_samples` — samples on every triangle within a spacing (the
+  field marks its surface voxels with them).
 * :func:`crossing_counts` / :func:`winding_numbers` — exact, watertight signed ray-crossing counts.
 """
 
@@ -14,7 +16,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import sparse
-from scipy.spatial import cKDTree
 
 def closest_point_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray
                                ) -> tuple[np.ndarray, np.ndarray]:
@@ -74,10 +75,6 @@ def lattice_samples(vertices: np.ndarray, faces: np.ndarray, spacing: float) -> 
         pts.append(np.einsum("pc,tcd->tpd", w, tri[sel]).reshape(-1, 3))
         fid.append(np.repeat(sel, len(w)))
     return np.concatenate(pts), np.concatenate(fid)
-
-
-#: (point, face) pairs tested at once by :func:`_best_candidates` (bounds its temporary memory, ~250 B/pair).
-PAIR_BLOCK = 1 << 20
 
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray, chunk: int = 1 << 20) -> np.ndarray:
@@ -167,102 +164,144 @@ def _ragged(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     return shift + np.arange(total)
 
 
-def _best_candidates(p: np.ndarray, idx: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
-                     face_normals: np.ndarray, sample_face: np.ndarray, sample_offsets: np.ndarray | None
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """For points (m,3) and their nearest samples (m,k): distance, face, barycentrics and signed normal
-    side of the closest face among the samples' faces. Duplicate (point, face) pairs are tested once."""
-    m, k = idx.shape
-    if sample_offsets is None:
-        starts, lens = idx.ravel(), np.ones(m * k, dtype=np.int64)
-    else:
-        starts = sample_offsets[idx].ravel()
-        lens = sample_offsets[idx + 1].ravel() - starts
-    per_row = lens.reshape(m, k).sum(axis=1)
-    ends = np.cumsum(per_row)
-    dist = np.empty(m, dtype=np.float64)
-    face = np.empty(m, dtype=np.int64)
-    bary = np.empty((m, 3), dtype=vertices.dtype)
-    side = np.empty(m, dtype=np.float64)
-    nf = max(len(faces), 1)
-    # Blocks of whole rows holding about PAIR_BLOCK pairs each.
-    cuts = np.unique(np.concatenate([[0], np.searchsorted(ends, np.arange(PAIR_BLOCK, ends[-1], PAIR_BLOCK)),
-                                     [m]])) if m else np.zeros(1, np.int64)
-    for r0, r1 in zip(cuts[:-1], cuts[1:]):
-        sl = slice(r0 * k, r1 * k)
-        rows = np.repeat(np.arange(r0, r1), per_row[r0:r1])
-        cf = sample_face[_ragged(starts[sl], lens[sl])]
-        key = np.sort(rows * nf + cf)
-        keep = np.ones(len(key), dtype=bool)
-        keep[1:] = key[1:] != key[:-1]
-        key = key[keep]
-        rows, cf = key // nf, key % nf
-        pr = p[rows]
-        f3 = faces[cf]
-        q, b = closest_point_on_triangles(pr, vertices[f3[:, 0]], vertices[f3[:, 1]], vertices[f3[:, 2]])
-        diff = pr - q
-        d = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-        sd = np.einsum("ij,ij->i", diff, face_normals[cf])
-        # Among (near-)ties prefer the face whose normal sees the point most squarely: robust sign at edges.
-        score = d - 1e-7 * np.abs(sd) / np.maximum(d, 1e-12)
-        first = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+class MeshQuery:
+    """Exact closest points on a triangle mesh: libigl's AABB tree (double precision), built once.
+
+    Distances and closest points are the tree's; the face reported for a point whose closest point lies
+    on an edge or a vertex is, among the faces that meet there (vertices welded by position, so UV seams
+    do not split them), the one whose plane sees the point most squarely: its normal then gives the
+    right side of the surface at convex and concave edges alike (a thin wedge's two faces both reach
+    the same edge point; the one whose normal points at the query is the one it lies in front of)."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None = None) -> None:
+        import igl
+
+        self.vertices = np.ascontiguousarray(vertices, dtype=np.float64)
+        self.faces = np.ascontiguousarray(faces, dtype=np.int64)
+        self.normals = face_normals(self.vertices, self.faces) if normals is None else np.asarray(normals)
+        self._tree = igl.AABB()
+        if len(self.faces):
+            self._tree.init(self.vertices, self.faces)
+        self._incidence: sparse.csr_array | None = None
+
+    def _faces_at_vertices(self) -> sparse.csr_array:
+        """Welded vertex → faces (CSR) and each vertex's welded id, made on first need."""
+        if self._incidence is None:
+            _, weld = np.unique(self.vertices, axis=0, return_inverse=True)
+            self._weld = weld.ravel()
+            nf = len(self.faces)
+            self._incidence = sparse.csr_array(
+                (np.ones(3 * nf, dtype=np.int8), (self._weld[self.faces.ravel()], np.repeat(np.arange(nf), 3))),
+                shape=(int(self._weld.max()) + 1 if nf else 0, nf))
+        return self._incidence
+
+    def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Distance (M,), closest face (M,), barycentrics (M,3) on it and the normal's side (+1 in front,
+        −1 behind) for each point (M,3)."""
+        p = np.ascontiguousarray(points, dtype=np.float64)
+        dist, face, closest = self.nearest(p)
+        face, bary, side = self.resolve(p, dist, face, closest)
+        return dist, face, bary, side
+
+    def nearest(self, points: np.ndarray, chunk: int = 1 << 20) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The tree's answer alone: distance (M,), a closest face (M,) and the closest point (M,3)."""
+        p = np.ascontiguousarray(points, dtype=np.float64)
+        m = len(p)
+        if m and len(self.faces) == 0:
+            raise ValueError("closest points on a mesh without faces")
+        face = np.empty(m, dtype=np.int64)
+        dist = np.empty(m)
+        closest = np.empty((m, 3))
+        for s in range(0, m, chunk):
+            sl = slice(s, s + chunk)
+            d2, face[sl], closest[sl] = self._tree.squared_distance(self.vertices, self.faces, p[sl])
+            dist[sl] = np.sqrt(d2)
+        return dist, face, closest
+
+    def resolve(self, points: np.ndarray, dist: np.ndarray, face: np.ndarray, closest: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Face (the squarest at edges and vertices), barycentrics and side for :meth:`nearest`'s answer
+        (``dist`` is updated in place where another face reaches the point within rounding)."""
+        p = np.ascontiguousarray(points, dtype=np.float64)
+        face = face.copy()
+        bary = _barycentric(closest, self.vertices, self.faces[face])
+        side = np.einsum("ij,ij->i", p - closest, self.normals[face])
+        # Closest point on (or within rounding of) an edge or a vertex: test every face that meets there.
+        on_feature = np.flatnonzero(bary.min(axis=1) <= 1e-6)
+        if len(on_feature):
+            self._tie_break(p, on_feature, face, dist, bary, side)
+        return face, bary, np.where(side >= 0, 1.0, -1.0)
+
+    def _pairs(self, p: np.ndarray, face: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Distance, barycentrics and signed normal offset of points to one face each."""
+        f3 = self.faces[face]
+        q, bary = closest_point_on_triangles(p, self.vertices[f3[:, 0]], self.vertices[f3[:, 1]],
+                                             self.vertices[f3[:, 2]])
+        diff = p - q
+        return (np.sqrt(np.einsum("ij,ij->i", diff, diff)), bary,
+                np.einsum("ij,ij->i", diff, self.normals[face]))
+
+    def _tie_break(self, p: np.ndarray, rows: np.ndarray, face: np.ndarray, dist: np.ndarray, bary: np.ndarray,
+                   side: np.ndarray) -> None:
+        """For the points ``rows``, replace the face by the most squarely facing one among the faces that
+        share the closest edge or vertex and reach it within rounding (in place)."""
+        inc = self._faces_at_vertices()
+        # The closest feature's vertices: those of the face with a non-zero weight (1 or 2 of them).
+        corner = self._weld[self.faces[face[rows]]]  # (r,3) welded ids
+        use = bary[rows] > 1e-6
+        r_idx, c_idx = np.nonzero(use)
+        verts = corner[r_idx, c_idx]
+        starts, stops = inc.indptr[verts], inc.indptr[verts + 1]
+        pair_row = np.repeat(r_idx, stops - starts)
+        pair_face = inc.indices[_ragged(starts, stops - starts)].astype(np.int64)
+        key = np.unique(pair_row * len(self.faces) + pair_face)
+        pair_row, pair_face = key // len(self.faces), key % len(self.faces)
+        d, b, sd = self._pairs(p[rows[pair_row]], pair_face)
+        # Among ties (within rounding) prefer the face whose normal sees the point most squarely.
+        tie = d <= dist[rows[pair_row]] * (1 + 1e-9) + 1e-12
+        score = np.where(tie, -np.abs(sd) / np.maximum(d, 1e-300), np.inf)
+        first = np.flatnonzero(np.r_[True, pair_row[1:] != pair_row[:-1]])
         best = np.minimum.reduceat(score, first)
-        pos = np.where(score == np.repeat(best, np.diff(np.r_[first, len(rows)])), np.arange(len(rows)), len(rows))
-        pick = np.minimum.reduceat(pos, first)
-        out = rows[first]
-        dist[out], face[out], bary[out], side[out] = d[pick], cf[pick], b[pick], sd[pick]
-    return dist, face, bary, side
+        at = np.where(score == np.repeat(best, np.diff(np.r_[first, len(score)])), np.arange(len(score)), len(score))
+        pick = np.minimum.reduceat(at, first)
+        ok = np.isfinite(best)
+        out = rows[pair_row[first[ok]]]
+        pick = pick[ok]
+        face[out], dist[out], bary[out], side[out] = pair_face[pick], d[pick], b[pick], sd[pick]
 
 
-def nearest_on_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, face_normals: np.ndarray,
-                    tree: cKDTree, sample_face: np.ndarray, k: int = 8, chunk: int = 250_000,
-                    spacing: float | np.ndarray | None = None, certify_within: float = np.inf, max_k: int = 512,
-                    sample_offsets: np.ndarray | None = None
+def _barycentric(q: np.ndarray, vertices: np.ndarray, f3: np.ndarray) -> np.ndarray:
+    """Barycentric coordinates (M,3) of points ``q`` on their triangles (vertex ids ``f3`` (M,3)), clipped
+    to the triangle; degenerate triangles get the weights of their closest point's Voronoi region."""
+    import igl
+
+    a, b, c = vertices[f3[:, 0]], vertices[f3[:, 1]], vertices[f3[:, 2]]
+    bary = igl.barycentric_coordinates(q, a, b, c)
+    bad = np.flatnonzero(~np.isfinite(bary).all(axis=1))
+    if len(bad):  # a segment (or a point): the weights along its longest edge
+        corners = np.stack([a[bad], b[bad], c[bad]], axis=1)  # (m,3,3)
+        ends = np.array([[0, 1], [1, 2], [2, 0]])
+        vec = corners[:, ends[:, 1]] - corners[:, ends[:, 0]]  # (m,3 edges,3)
+        e = np.argmax((vec ** 2).sum(axis=2), axis=1)
+        rows = np.arange(len(bad))
+        edge = vec[rows, e]
+        length2 = (edge ** 2).sum(axis=1)
+        t = np.clip(((q[bad] - corners[rows, ends[e, 0]]) * edge).sum(axis=1) / np.where(length2 > 0, length2, 1.0),
+                    0.0, 1.0)
+        w = np.zeros((len(bad), 3))
+        w[rows, ends[e, 0]] = 1.0 - t
+        w[rows, ends[e, 1]] += t
+        bary[bad] = w
+    np.clip(bary, 0.0, 1.0, out=bary)
+    bary /= bary.sum(axis=1, keepdims=True)
+    return bary
+
+
+def closest_on_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Distance, closest face, barycentrics and normal-based sign (+1 outside) for each point.
-
-    Candidates are the faces of the ``k`` nearest surface samples: ``sample_face[i]`` is sample i's face,
-    or, with ``sample_offsets`` (CSR), ``sample_face[sample_offsets[i]:sample_offsets[i+1]]`` its faces.
-    With ``spacing`` — every point of a triangle has a sample of that triangle within ``spacing`` (a
-    float, or one bound per point valid around it), e.g. from :func:`lattice_samples` or
-    :func:`surface_samples` — the result is *certified exact*: the closest point q on the closest triangle
-    T is inside T, inside one of its edges (then p − q is orthogonal to T, or to that edge) or a vertex, so
-    a sample w of T next to q on T's plane (or on that edge) has |p − w|² = d² + |q − w|² ≤ d² + spacing²;
-    wherever the k-th neighbour is farther than that, every possible triangle was tested. Points closer
-    than ``certify_within`` that are not yet certain are queried again with 4× more neighbours (up to
-    ``max_k``).
-    """
-    n = len(points)
-    n_samples = len(sample_face) if sample_offsets is None else len(sample_offsets) - 1
-    dist = np.empty(n)
-    face = np.empty(n, dtype=np.int64)
-    bary = np.empty((n, 3))
-    side = np.empty(n)
-    bound = None if spacing is None else np.broadcast_to(np.asarray(spacing, dtype=np.float64), (n,))
-    for s in range(0, n, chunk):
-        p = np.asarray(points[s:s + chunk], dtype=vertices.dtype)
-        sl = slice(s, s + len(p))
-        todo = np.arange(len(p))
-        kk = k
-        while len(todo):
-            kk = min(kk, n_samples)
-            nd, idx = tree.query(p[todo], k=kk, workers=-1)
-            nd, idx = nd.reshape(len(todo), kk), idx.reshape(len(todo), kk)
-            d, f, b, sd = _best_candidates(p[todo], idx, vertices, faces, face_normals, sample_face,
-                                           sample_offsets)
-            first = kk == k
-            if not first:  # a later round can only improve: keep the better of the two
-                better = d < dist[sl][todo]
-                d, f, b, sd = (np.where(better, d, dist[sl][todo]), np.where(better, f, face[sl][todo]),
-                               np.where(better[:, None], b, bary[sl][todo]), np.where(better, sd, side[sl][todo]))
-            dist[sl][todo], face[sl][todo], bary[sl][todo], side[sl][todo] = d, f, b, sd
-            if bound is None or kk >= min(max_k, n_samples):
-                break
-            reach = (d * d + bound[sl][todo] ** 2) * (1 + 1e-5) + 1e-12  # float32 rounding margin
-            unsure = (nd[:, -1] ** 2 <= reach) & (d < certify_within)
-            todo = todo[unsure]
-            kk *= 4
-    return dist, face, bary, np.where(side >= 0, 1.0, -1.0)
+    """Exact distance, closest face, barycentrics and normal side (+1 outside) of each point: one
+    :class:`MeshQuery` used once."""
+    return MeshQuery(vertices, faces, normals).query(points)
 
 
 def _resolved_edge_signs(q0: np.ndarray, q1: np.ndarray, pt: np.ndarray) -> np.ndarray:

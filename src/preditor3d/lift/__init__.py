@@ -18,7 +18,8 @@ from scipy import ndimage
 
 from ..cameras import Rig
 from ..types import Field, Mask3D, Regions2D
-from ..voxels import depth_voxel, edited_box, field_depth, hull_candidates, project, visibility
+from ..voxels import (depth_voxel, edited_box, field_depth, hull_candidates, project_voxels, visibility,
+                      within_band)
 
 #: Depth tolerance for "this view sees this voxel", in voxels.
 VISIBILITY_TOL_VOXELS = 2.0
@@ -50,7 +51,7 @@ def lift_region(field: Field, regions: np.ndarray, rig: Rig, depth: np.ndarray |
     if not regions.any():
         return Mask3D(spec, out)
     regions = _grow(regions)
-    cand, proj = hull_candidates(spec, rig, any_masks=regions, within=field.sdf < field.trunc,
+    cand, proj = hull_candidates(spec, rig, any_masks=regions, within=within_band(field),
                                  return_projection=True)
     if len(cand) == 0:
         return Mask3D(spec, out)
@@ -99,7 +100,7 @@ def lift_geometry_change(field_i: Field, field_e: Field, regions_i: np.ndarray, 
         flat = np.ravel_multi_index(tuple(i + sl.start for i, sl in zip(local, box)), spec.shape)
         data = mask.data
         if len(flat) and regions.any():
-            proj = project(spec.flat_centers(flat), rig)
+            proj = project_voxels(spec, flat, rig)
             covered = proj.lookup(_grow(np.asarray(regions, bool)), fill=False).any(axis=0)
             if covered.any():
                 data = data.copy()

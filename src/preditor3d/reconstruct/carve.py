@@ -138,15 +138,22 @@ class CarveReconstructor:
         """Colour the surface voxels of T from the edited view that sees each most squarely (written into
         ``field``'s patch, whose box holds T)."""
         spec = field.spec
-        near = np.abs(field.sdf.ravel()[cand]) < field.trunc
+        lo = np.array([sl.start for sl in field.box])
+
+        def at(flat: np.ndarray) -> tuple[np.ndarray, ...]:  # flat grid indices → indices into the patch
+            return tuple(i - o for i, o in zip(np.unravel_index(flat, spec.shape), lo))
+
+        # T lies in the patch's box (with a voxel to spare for the gradient): read the patch, not the grid.
+        sdf = field.patch_sdf
+        near = np.abs(sdf[at(cand)]) < field.trunc
         vox = cand[near]
         if len(vox) == 0:
             return
         rig = edited.rig
-        grad = _gradient_at(field.sdf, vox)
+        grad = _gradient_at(sdf, np.ravel_multi_index(at(vox), sdf.shape))
         normal = grad / np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-12)
         # The colour of a voxel is that of its closest surface point: step back along the normal.
-        pts = spec.flat_centers(vox) - field.sdf.ravel()[vox][:, None] * normal
+        pts = spec.flat_centers(vox) - sdf[at(vox)][:, None] * normal
         proj = project(pts, rig)
         depth_e = field_depth(field, rig)
         visible, _ = visibility(proj, depth_e, max(tol, self.tol_voxels * depth_voxel(spec)))
@@ -160,11 +167,6 @@ class CarveReconstructor:
         seen = np.isfinite(score.max(axis=0))
         rgb = proj.lookup(edited.rgb, fill=1.0)  # (N,P,3)
         patch = field.patch_color
-        lo = np.array([sl.start for sl in field.box])
-
-        def at(flat: np.ndarray) -> tuple[np.ndarray, ...]:  # flat grid indices → indices into the patch
-            return tuple(i - o for i, o in zip(np.unravel_index(flat, spec.shape), lo))
-
         patch[at(vox[seen])] = rgb[best[seen], np.nonzero(seen)[0]]
         # Unseen surface voxels whose surface may have changed (new, or near a carved/filled voxel) take
         # the nearest seen colour; unseen voxels elsewhere keep the original's colour.
@@ -179,13 +181,13 @@ class CarveReconstructor:
 
 
 def _gradient_at(sdf: np.ndarray, flat: np.ndarray) -> np.ndarray:
-    """Central-difference gradient of a grid at flat voxel indices only (clamped at the border)."""
+    """Central-difference gradient of a grid at flat voxel indices only (clamped at the border; on a patch
+    whose box holds every neighbour the same as on the whole grid)."""
     idx = np.stack(np.unravel_index(flat, sdf.shape), axis=1)
-    a = sdf.shape[0]
     grad = np.empty((len(flat), 3), dtype=np.float32)
     for axis in range(3):
         up, dn = idx.copy(), idx.copy()
-        up[:, axis] = np.minimum(up[:, axis] + 1, a - 1)
+        up[:, axis] = np.minimum(up[:, axis] + 1, sdf.shape[axis] - 1)
         dn[:, axis] = np.maximum(dn[:, axis] - 1, 0)
         grad[:, axis] = sdf[tuple(up.T)] - sdf[tuple(dn.T)]
     return grad
