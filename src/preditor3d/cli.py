@@ -155,7 +155,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --masks auto: grow (or, if negative, shrink) the found masks by this many pixels")
     add_options(e, MergeConfig, [Opt("mode", flag="--merge"), Opt("dilation", type=_int_range(0, 32)),
                                  Opt("theta", type=_float_range(0.0, 1.0))], dest_prefix=MERGE)
-    add_options(e, EditConfig, [Opt("resolution", type=res, metavar="A"), "keep_original", "cache"])
+    add_options(e, EditConfig, [Opt("resolution", type=res, metavar="A"), "reconstruct", "merge_space",
+                                "keep_original", "cache"])
+    e.add_argument("--weights-gtr", metavar="PATH", help="GTR's ckpt.pth (or its folder) from snap-research/gtr, "
+                   "for --reconstruct gtr (Snap Inc. Non-Commercial License: non-commercial research use only)")
+    e.add_argument("--gtr-refine", action="store_true", help="with --reconstruct gtr: GTR's per-object texture "
+                   "refinement (50 steps on the edited views)")
     e.add_argument("--json", action="store_true", help="print a JSON summary with per-stage seconds")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -310,13 +315,20 @@ def _preflight_edit(args) -> None:
     _check_prompts(args.source, args.target)
     args.device = check_device(args.device)
     limits.check_resolution(args.resolution)
+    if args.merge_space == "features" and args.reconstruct != "gtr":
+        raise CliError("--merge-space features merges GTR's feature grids and needs --reconstruct gtr")
     needs_mvdream = not args.edited_views
-    if needs_mvdream or args.regions == "grounded":
-        _preflight_weights(mvdream=needs_mvdream, grounded=args.regions == "grounded", args=args)
+    if needs_mvdream or args.regions == "grounded" or args.reconstruct == "gtr":
+        _preflight_weights(mvdream=needs_mvdream, grounded=args.regions == "grounded", args=args,
+                           gtr=args.reconstruct == "gtr")
 
 
-def _preflight_weights(mvdream: bool, grounded: bool, args) -> None:
+def _preflight_weights(mvdream: bool, grounded: bool, args, gtr: bool = False) -> None:
     """Find (and check the layout of) the learned stages' weights before any heavy work; no torch."""
+    if gtr:
+        from .reconstruct.gtr.loading import preflight as gtr_preflight
+
+        gtr_preflight(args.weights_gtr)
     if mvdream:
         from .edit2d.mvdream.loading import preflight as mvdream_preflight
 
@@ -387,8 +399,13 @@ def _cmd_edit(args) -> int:
         editor = EDITORS.create("mvdream", weights=args.weights, device=args.device, dtype=args.dtype,
                                 base_weights=args.base_weights, **mvdream)
     config = from_args(EditConfig, args, merge=from_args(MergeConfig, args, MERGE), progress=_progress(args))
-    result = run_edit(asset, np.asarray(masks), editor, detector, config=config, source=args.source or "",
-                      target=args.target or "", original_views=views)
+    from .reconstruct import RECONSTRUCTORS
+
+    options = {"weights": args.weights_gtr, "device": args.device, "dtype": args.dtype or "float32",
+               "refine_texture": args.gtr_refine} if config.reconstruct == "gtr" else {}
+    reconstructor = RECONSTRUCTORS.create(config.reconstruct, **options)
+    result = run_edit(asset, np.asarray(masks), editor, detector, reconstructor, config=config,
+                      source=args.source or "", target=args.target or "", original_views=views)
     with stage:
         written = write_scene(result.meshes, stage.dir / out.name)
     summary = {

@@ -4,6 +4,7 @@ line is built from them (:mod:`preditor3d.options`), so each default lives here 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 from .merge.config import MergeConfig
 
@@ -18,6 +19,13 @@ class EditConfig:
     """A: voxels per side of the editing grid, 64 (fast), 128 or 256 (finest)."""
     merge: MergeConfig = field(default_factory=MergeConfig)
     """Alg. 1's mode, dilation d and θ."""
+    reconstruct: Literal["carve", "gtr"] = "carve"
+    """How the edited object is reconstructed from the edited views: carve (model-free silhouette carving,
+    offline) or gtr (the paper's feed-forward GTR; torch and its weights, --weights-gtr)."""
+    merge_space: Literal["fields", "features"] = "fields"
+    """fields: merge the decoded fields (your original stays exact); features: Alg. 1 on GTR's feature
+    grids of the original and the edited views, decoded after the merge (the paper's setting; needs
+    --reconstruct gtr)."""
     keep_original: bool = True
     """Keep your own triangles, exactly, wherever the merged field equals the original (else the whole
     object is decoded from the grid)."""

@@ -22,7 +22,8 @@ from .fields.cache import cached_field
 from .lift import lift
 from .config import DEFAULT_RESOLUTION, EditConfig  # noqa: F401 - re-exported
 from .merge import merge
-from .reconstruct import CarveReconstructor, Reconstructor
+from .merge.features import merge_features
+from .reconstruct import RECONSTRUCTORS, Reconstructor
 from .render import render
 from ._signals import check_interrupted
 from .segment import ChangeDetector, RegionDetector
@@ -70,7 +71,9 @@ def run_edit(asset: Asset, user_masks: np.ndarray, editor: Editor, detector: Reg
              source: str = "", target: str = "", original_views: Views | None = None) -> EditResult:
     """Run the method on ``asset`` with the user's masks (4,H,W) and an editor for the 2D step."""
     detector = detector or ChangeDetector()
-    reconstructor = reconstructor or CarveReconstructor()
+    reconstructor = reconstructor or RECONSTRUCTORS.create(config.reconstruct)
+    if config.merge_space == "features" and not hasattr(reconstructor, "reconstruct_views"):
+        raise ValueError("--merge-space features needs a reconstructor with feature grids (--reconstruct gtr)")
     steps = ("render", "edit 2D", "regions 2D", "field", "reconstruct", "lift", "merge", "extract")
     # disable=None: no bar where stderr is not a terminal (logs, pipes), so errors stay one line there
     with tqdm(total=len(steps), disable=None if config.progress else True, leave=False, unit="stage") as bar:
@@ -96,9 +99,13 @@ def run_edit(asset: Asset, user_masks: np.ndarray, editor: Editor, detector: Reg
         # 6. Lift the 2D regions to 3D masks M_i (on Field_i) and M_e (on Field_e)
         with clock("lift"):
             m_i, m_e = lift(field_i, field_e, regions, views_i.rig, depth=views_i.depth)
-        # 7. Merge (Alg. 1)
+        # 7. Merge (Alg. 1): of the decoded fields, or of GTR's feature grids (V_i from the original views)
         with clock("merge"):
-            merged, written = merge(field_i, field_e, m_i, m_e, config.merge)
+            if config.merge_space == "features":
+                merged, written = merge_features(reconstructor.reconstruct_views(views_i, spec), field_e, m_i, m_e,
+                                                 config.merge)
+            else:
+                merged, written = merge(field_i, field_e, m_i, m_e, config.merge)
         # 8. Decode the mesh; keep the original triangles where nothing changed
         with clock("extract"):
             keep = config.keep_original and config.merge.mode != "none"

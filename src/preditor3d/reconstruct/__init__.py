@@ -1,7 +1,7 @@
 """Stage 4b: reconstruction of the edited shape. Views(edit), Field_i, user masks → Field_e.
 
-Backends: ``carve`` (model-free silhouette carving with visibility, colour from the best view) and,
-later, ``gtr`` (the feed-forward GTR model).
+Backends: ``carve`` (model-free silhouette carving with visibility, colour from the best view) and
+``gtr`` (the paper's feed-forward GTR model, :mod:`.gtr`; needs torch and its weights).
 """
 
 from __future__ import annotations
@@ -23,5 +23,14 @@ class Reconstructor(Protocol):
 
 RECONSTRUCTORS: Registry[Reconstructor] = Registry("reconstruct")
 RECONSTRUCTORS.register("carve", CarveReconstructor)
+
+
+def _gtr(**options) -> Reconstructor:
+    from .gtr import GTRReconstructor  # torch only when chosen
+
+    return GTRReconstructor.from_options(**options)
+
+
+RECONSTRUCTORS.register("gtr", _gtr)
 
 __all__ = ["Reconstructor", "CarveReconstructor", "RECONSTRUCTORS"]
