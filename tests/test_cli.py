@@ -20,7 +20,7 @@ from preditor3d.pipeline import render_views
 from preditor3d.viewsio import read_cameras, read_views, write_masks
 
 STAGES = ["render", "edit 2D", "regions 2D", "field", "reconstruct", "lift", "merge", "extract"]
-SUBCOMMANDS = ["render", "edit", "demo", "eval", "bench", "make-case"]
+SUBCOMMANDS = ["render", "edit", "demo", "eval", "bench", "make-case", "batch"]
 
 
 def digest(folder: Path) -> dict[str, str]:

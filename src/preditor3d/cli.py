@@ -214,6 +214,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--part", help="name of the part to edit (default: chosen by name)")
     c.add_argument("--out", required=True, help="case folder to write")
     c.add_argument("--seed", type=_int_range(0, _SEED_MAX), default=0, help="random seed for masks and disturbances")
+
+    from .batch import add_batch_parser
+
+    add_batch_parser(sub)
     return p
 
 
@@ -518,8 +522,14 @@ def _cmd_make_case(args) -> int:
     return 0
 
 
+def _cmd_batch(args) -> int:
+    from .batch import run_batch
+
+    return run_batch(args)
+
+
 COMMANDS = {"render": _cmd_render, "edit": _cmd_edit, "demo": _cmd_demo, "eval": _cmd_eval, "bench": _cmd_bench,
-            "make-case": _cmd_make_case}
+            "make-case": _cmd_make_case, "batch": _cmd_batch}
 
 
 # ------------------------------------------------------------------------------------------ entry point
