@@ -20,7 +20,7 @@ from preditor3d.pipeline import render_views
 from preditor3d.viewsio import read_cameras, read_views, write_masks
 
 STAGES = ["render", "edit 2D", "regions 2D", "field", "reconstruct", "lift", "merge", "extract"]
-SUBCOMMANDS = ["render", "edit", "demo", "eval", "bench", "make-case", "batch"]
+SUBCOMMANDS = ["render", "edit", "demo", "eval", "bench", "make-case", "batch", "serve"]
 
 
 def digest(folder: Path) -> dict[str, str]:
@@ -68,7 +68,7 @@ def test_help(capsys):
 def test_subcommand_help(sub, capsys):
     code, out, _ = run_main([sub, "--help"], capsys)
     assert code == 0 and f"usage: preditor3d {sub}" in out
-    assert "--out" in out or sub == "eval"
+    assert "--out" in out or sub in ("eval", "serve")
 
 
 def test_no_command_prints_help_and_fails(capsys):

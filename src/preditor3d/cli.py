@@ -215,9 +215,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", required=True, help="case folder to write")
     c.add_argument("--seed", type=_int_range(0, _SEED_MAX), default=0, help="random seed for masks and disturbances")
 
+    from .app import add_serve_parser
     from .batch import add_batch_parser
 
     add_batch_parser(sub)
+    add_serve_parser(sub, parents=(common,))
     return p
 
 
@@ -522,6 +524,12 @@ def _cmd_make_case(args) -> int:
     return 0
 
 
+def _cmd_serve(args) -> int:
+    from .app import run_serve
+
+    return run_serve(args)
+
+
 def _cmd_batch(args) -> int:
     from .batch import run_batch
 
@@ -529,7 +537,7 @@ def _cmd_batch(args) -> int:
 
 
 COMMANDS = {"render": _cmd_render, "edit": _cmd_edit, "demo": _cmd_demo, "eval": _cmd_eval, "bench": _cmd_bench,
-            "make-case": _cmd_make_case, "batch": _cmd_batch}
+            "make-case": _cmd_make_case, "batch": _cmd_batch, "serve": _cmd_serve}
 
 
 # ------------------------------------------------------------------------------------------ entry point
