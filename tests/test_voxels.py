@@ -26,7 +26,7 @@ def test_project_voxels_is_project_of_the_centres(resolution):
     np.testing.assert_allclose(a.depth, b.depth, rtol=1e-6, atol=1e-6)
     uv = np.stack([cam.project(spec.flat_centers(flat))[0] for cam in rig])  # (N,P,2) float64
     border = (np.abs(uv - np.round(uv)) < 1e-3).any(axis=-1)
-    same = (a.row == b.row) & (a.col == b.col) & (a.inside == b.inside)
+    same = (a.pixel(48, 48) == b.pixel(48, 48)) & (a.inside == b.inside)
     assert np.all(same | border | ~b.inside)
     assert np.array_equal(a.inside | border, b.inside | border)
 
@@ -35,15 +35,12 @@ def brute_candidates(spec: GridSpec, rig: Rig, any_masks=None, all_masks=None, w
     """Every voxel centre projected at full resolution (no coarse pass), tested by direct indexing."""
     flat = np.arange(spec.resolution**3)
     proj = project_voxels(spec, flat, rig)
-    n = len(rig)
-    r = np.clip(proj.row, 0, rig.size[0] - 1)
-    c = np.clip(proj.col, 0, rig.size[1] - 1)
-    views = np.arange(n)[:, None]
+    px = proj.pixel(*rig.size)
     ok = proj.inside.any(axis=0)
     if any_masks is not None:
-        ok &= (proj.inside & any_masks[views, r, c]).any(axis=0)
+        ok &= (proj.inside & any_masks.reshape(-1)[px]).any(axis=0)
     if all_masks is not None:
-        ok &= (~proj.inside | all_masks[views, r, c]).all(axis=0)
+        ok &= (~proj.inside | all_masks.reshape(-1)[px]).all(axis=0)
     if within is not None:
         ok &= within.ravel()
     return flat[ok]

@@ -12,6 +12,7 @@ from functools import cached_property
 import numpy as np
 from scipy import ndimage
 
+from ._parallel import for_chunks
 from .cameras import Rig
 from .types import Field, GridSpec, PatchedField
 
@@ -19,10 +20,11 @@ from .types import Field, GridSpec, PatchedField
 @dataclass(frozen=True)
 class Projection:
     """Voxel centres (P of them) projected into N views: pixel row/col (N,P), whether the pixel is in the
-    image (N,P) and the depth along each camera's axis (N,P)."""
+    image (N,P) and the depth along each camera's axis (N,P). A projection made for one image size
+    (:func:`project_voxels`) holds that size's pixel index instead of row/col (None)."""
 
-    row: np.ndarray
-    col: np.ndarray
+    row: np.ndarray | None
+    col: np.ndarray | None
     inside: np.ndarray
     depth: np.ndarray
 
@@ -35,6 +37,9 @@ class Projection:
         once per image size)."""
         hit = self._pixels.get((height, width))
         if hit is None:
+            if self.row is None or self.col is None:
+                raise ValueError(f"this projection was made for {next(iter(self._pixels), '?')} images, "
+                                 f"not {(height, width)}")
             n = self.row.shape[0]
             dtype = np.int32 if n * height * width < 2 ** 31 else np.int64
             r = np.clip(self.row, 0, height - 1).astype(dtype, copy=False)
@@ -47,15 +52,36 @@ class Projection:
     def subset(self, keep: np.ndarray) -> Projection:
         """The projections of the points selected by ``keep`` (bool or indices over P); the pixel
         indices already computed come along."""
-        out = Projection(self.row[:, keep], self.col[:, keep], self.inside[:, keep], self.depth[:, keep])
+        out = Projection(None if self.row is None else self.row[:, keep], None if self.col is None else self.col[:, keep],
+                         self.inside[:, keep], self.depth[:, keep])
         for size, pixel in self._pixels.items():
             out._pixels[size] = pixel[:, keep]
+        return out
+
+    @staticmethod
+    def concat(parts: "list[Projection]") -> "Projection":
+        """The projections of several point sets, one after the other (pixel indices computed for all of
+        them come along)."""
+        def cat(name: str) -> np.ndarray | None:
+            arrays = [getattr(p, name) for p in parts]
+            return None if any(a is None for a in arrays) else np.concatenate(arrays, axis=1)
+
+        out = Projection(cat("row"), cat("col"), cat("inside"), cat("depth"))
+        for size in set.intersection(*(set(p._pixels) for p in parts)):
+            out._pixels[size] = np.concatenate([p._pixels[size] for p in parts], axis=1)
         return out
 
     def lookup(self, images: np.ndarray, fill=0) -> np.ndarray:
         """Per-view values of (N,H,W[,C]) images at the projections; ``fill`` where outside the image."""
         n, h, w = images.shape[:3]
-        vals = images.reshape((n * h * w,) + images.shape[3:])[self.pixel(h, w)]
+        flat = images.reshape((n * h * w,) + images.shape[3:])
+        pixel = self.pixel(h, w)
+        vals = np.empty(pixel.shape + images.shape[3:], dtype=images.dtype)
+
+        def gather(sl: slice) -> None:
+            vals[:, sl] = flat[pixel[:, sl]]
+
+        for_chunks(pixel.shape[1], gather, step=1 << 17)
         if vals.dtype == bool and vals.ndim == 2 and isinstance(fill, (bool, np.bool_)):
             return vals & self.inside if not fill else vals | ~self.inside
         out = np.where(self.inside if vals.ndim == 2 else self.inside[..., None], vals, fill)
@@ -81,50 +107,57 @@ def project(points: np.ndarray, rig: Rig, margin: float = 0.0) -> Projection:
     return Projection(row, col, inside, depth)
 
 
-def project_voxels(spec: GridSpec, flat: np.ndarray, rig: Rig) -> Projection:
+def project_voxels(spec: GridSpec, flat: np.ndarray, rig: Rig, margin: float = 0.0) -> Projection:
     """:func:`project` of the centres of voxels given by flat indices, without forming the points: a
     centre's camera coordinates are sums of per-axis tables (the grid is axis-aligned), a few gathers and
-    adds per voxel and view instead of a matrix product (the same float32 arithmetic up to rounding)."""
+    adds per voxel and view instead of a matrix product (the same float32 arithmetic up to rounding).
+    The pixel index into the rig's images is filled in the same pass; ``margin`` as for :func:`project`."""
     a = spec.resolution
     flat = np.asarray(flat)
-    small = a ** 3 < 2 ** 31
-    i, rem = np.divmod(flat.astype(np.int32) if small else flat, a * a)
-    j, k = np.divmod(rem, a)
     axis = spec.lo + (np.arange(a) + 0.5) * spec.voxel_size
     n, p = len(rig), len(flat)
-    row, col = np.empty((n, p), dtype=np.int32), np.empty((n, p), dtype=np.int32)
+    (height, width) = rig.size
+    index = np.int32 if n * height * width < 2 ** 31 else np.int64
     inside, depth = np.empty((n, p), dtype=bool), np.empty((n, p), dtype=np.float32)
-    for m, cam in enumerate(rig):
-        w2c = cam.w2c
+    pixel = np.empty((n, p), dtype=index)
+    tables = []
+    for cam in rig:
+        w2c, f = cam.w2c, float(cam.focal)
+        # Tables that fold in the focal length and the image centre: u·d and v·d are sums of them.
+        rows = np.stack([-w2c[2], f * w2c[0] - cam.width / 2.0 * w2c[2], -f * w2c[1] - cam.height / 2.0 * w2c[2]])
+        # (x, y) part with the offset, per (i, j) (A² entries), and the z part per k: two gathers a value.
+        xy = rows[:, 0, None, None] * axis[:, None] + rows[:, 1, None, None] * axis[None, :] + rows[:, 3, None, None]
+        tables.append((xy.reshape(3, -1).astype(np.float32), (rows[:, 2, None] * axis).astype(np.float32)))
+    idx_type = np.int32 if a ** 3 < 2 ** 31 else np.int64
 
-        def coord(c: int) -> np.ndarray:  # camera coordinate c of every centre
-            t = np.outer(w2c[c, :3], axis).astype(np.float32)
-            out = t[0][i]
-            out += t[1][j]
-            out += t[2][k]
-            out += np.float32(w2c[c, 3])
-            return out
+    def chunk(sl: slice) -> None:  # chunks whose temporaries stay in cache, on every core
+        ij, k = np.divmod(flat[sl].astype(idx_type, copy=False), a)
+        for m, cam in enumerate(rig):
+            xy, z = tables[m]
+            d, u, v = (xy[c][ij] + z[c][k] for c in range(3))
+            depth[m, sl] = d
+            safe = np.where(np.abs(d) < 1e-12, np.float32(1e-12), d)
+            u /= safe
+            v /= safe
+            if margin > 0:
+                inside[m, sl] = ((d > 0) & (u > -margin) & (u < cam.width + margin) & (v > -margin)
+                                 & (v < cam.height + margin))
+            np.floor(u, out=u)
+            np.floor(v, out=v)
+            # Far outside the image the pixel is clamped anyway: keep the integers in range.
+            np.clip(u, -1, cam.width, out=u)
+            np.clip(v, -1, cam.height, out=v)
+            c, r = u.astype(np.int32), v.astype(np.int32)
+            if margin <= 0:
+                inside[m, sl] = (d > 0) & (c >= 0) & (c < cam.width) & (r >= 0) & (r < cam.height)
+            np.clip(r, 0, height - 1, out=r)
+            np.clip(c, 0, width - 1, out=c)
+            pixel[m, sl] = r * width + c + m * height * width
 
-        d = coord(2)
-        np.negative(d, out=d)
-        safe = np.where(np.abs(d) < 1e-12, np.float32(1e-12), d)
-        f = np.float32(cam.focal)
-        u = coord(0)
-        u *= f
-        u /= safe
-        u += np.float32(cam.width / 2.0)
-        v = coord(1)
-        v *= -f
-        v /= safe
-        v += np.float32(cam.height / 2.0)
-        np.floor(u, out=u)
-        np.floor(v, out=v)
-        inside[m] = (d > 0) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
-        # Far outside the image the pixel is clamped anyway: keep the integers in range.
-        col[m] = np.clip(u, -1, cam.width)
-        row[m] = np.clip(v, -1, cam.height)
-        depth[m] = d
-    return Projection(row, col, inside, depth)
+    for_chunks(p, chunk)
+    proj = Projection(None, None, inside, depth)
+    proj._pixels[(height, width)] = pixel
+    return proj
 
 
 def _subset(proj: Projection, keep: np.ndarray) -> Projection:
@@ -145,8 +178,9 @@ def hull_candidates(spec: GridSpec, rig: Rig, any_masks: np.ndarray | None = Non
     ``all_masks`` in every view whose image it falls in, optionally restricted to the bool grid ``within``
     (sorted). With ``return_projection`` also their :class:`Projection` (so callers need not project again).
 
-    Coarse-to-fine: blocks of ``4·coarse``³ and then ``coarse``³ voxels are tested first against masks
-    dilated by the block's projected radius, so the fine test touches only voxels that can pass.
+    Coarse-to-fine: blocks of ``4·coarse``³, ``coarse``³ and ``(coarse/2)``³ voxels are tested first
+    against masks dilated by the block's projected radius, so the fine test touches only voxels that can
+    pass.
     """
     if any_masks is None and all_masks is None:
         raise ValueError("hull_candidates needs any_masks, all_masks or both")
@@ -168,12 +202,16 @@ def hull_candidates(spec: GridSpec, rig: Rig, any_masks: np.ndarray | None = Non
         if len(bidx) == 0:
             return (empty, None) if return_projection else empty
         bh = spec.voxel_size * b
-        bcent = spec.lo + (bidx + 0.5) * bh
         # Block radius in pixels at the nearest possible depth, plus one pixel.
         rad_px = int(np.ceil(rig[0].focal * (np.sqrt(3) / 2 * bh) / near)) + 1
         # A block whose centre falls just off the image can still hold voxels on mask pixels at the border.
-        keep = _test(project(bcent, rig, margin=rad_px), _grow_masks(any_masks, rad_px),
-                     _grow_masks(all_masks, rad_px))
+        if a % b == 0:  # the blocks are the voxels of a coarser grid over the same box
+            nb = a // b
+            blocks = project_voxels(GridSpec(nb, spec.lo, spec.lo + nb * bh), bidx @ np.array([nb * nb, nb, 1]),
+                                    rig, margin=rad_px)
+        else:
+            blocks = project(spec.lo + (bidx + 0.5) * bh, rig, margin=rad_px)
+        keep = _test(blocks, _grow_masks(any_masks, rad_px), _grow_masks(all_masks, rad_px))
         bidx = bidx[keep]
         if len(bidx) == 0:
             return (empty, None) if return_projection else empty
@@ -191,11 +229,23 @@ def hull_candidates(spec: GridSpec, rig: Rig, any_masks: np.ndarray | None = Non
         flat = np.sort(np.ravel_multi_index(tuple(vox.T), spec.shape))
     if within is not None:
         flat = flat[within.ravel()[flat]]
-    proj = project_voxels(spec, flat, rig)
-    fine = _test(proj, any_masks, all_masks)
+    # The fine test chunk by chunk (on every core): only the voxels that pass keep their projection.
+    step = 1 << 16
+    parts: list = [None] * (-(-len(flat) // step))
+
+    def fine(sl: slice) -> None:
+        f = flat[sl]
+        proj = project_voxels(spec, f, rig)
+        ok = _test(proj, any_masks, all_masks)
+        parts[sl.start // step] = (f[ok].astype(np.int64), proj.subset(ok) if return_projection else None)
+
+    for_chunks(len(flat), fine, step=step)
+    if not parts:
+        return (empty, None) if return_projection else empty
+    cand = np.concatenate([c for c, _ in parts])
     if return_projection:
-        return flat[fine].astype(np.int64), _subset(proj, fine)
-    return flat[fine].astype(np.int64)
+        return cand, Projection.concat([pr for _, pr in parts])
+    return cand
 
 
 def _block_any(mask: np.ndarray, b: int) -> np.ndarray:
