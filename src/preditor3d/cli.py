@@ -125,8 +125,15 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("mesh", help="input mesh (.glb, .gltf, .obj, .ply); it is never modified")
     e.add_argument("--out", required=True, help="output mesh (.glb, .obj or .ply), in the input's own frame; "
                    "an OBJ's material library and textures are named after it (OUT.mtl, OUT_*.png)")
-    e.add_argument("--masks", required=True, help="folder with one grey PNG per view (view_0.png … view_3.png, "
+    e.add_argument("--masks", help="folder with one grey PNG per view (view_0.png … view_3.png, "
                    "white = may change), or 'auto' to find them from the source prompt (needs --regions grounded)")
+    where = e.add_argument_group("or say where in 3D (instead of --masks): nothing outside the region changes")
+    where.add_argument("--region-mesh", metavar="REGION.glb", help="a closed mesh in the input's own frame whose "
+                       "inside may change (Edit3D-Bench's 3d_edit_region.glb, VoxHammer's mask.glb)")
+    where.add_argument("--faces", metavar="FILE", help="the input's faces that may change: indices one per line, "
+                       "a JSON list or {\"faces\": [...]}, or {\"points\": [[x, y, z], ...]} face centroids")
+    where.add_argument("--mask-dilation", type=_int_range(0, 64), default=2, metavar="PX",
+                       help="grow the region's projection (the views' masks) by this many pixels")
     src = e.add_argument_group("the 2D edit: your own edited views, or prompts for MVDream")
     src.add_argument("--edited-views", metavar="DIR", help="your own 4 edited views (view_0.png … view_3.png, "
                      "same size as the renders; white or transparent background). Prompts given as well are "
@@ -204,6 +211,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="a small subset of cases (for a smoke run; your "
                    "--meshes are all kept)")
 
+    from .blender import add_blender_addon_parser
+    from .evaluate.edit3d_bench import add_edit3d_bench_parser
+
+    add_blender_addon_parser(sub, parents=[common, writes])
+    add_edit3d_bench_parser(sub, parents=[common, writes])
+
     c = sub.add_parser("make-case", parents=[common, writes],
                        help="make a ground-truth edit case from a mesh with named parts",
                        description="Write a case folder: original and edited meshes, the true region, "
@@ -214,6 +227,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--part", help="name of the part to edit (default: chosen by name)")
     c.add_argument("--out", required=True, help="case folder to write")
     c.add_argument("--seed", type=_int_range(0, _SEED_MAX), default=0, help="random seed for masks and disturbances")
+    c.add_argument("--layout", choices=("case", "edit3d-bench"), default="case", help="'case': our case folder; "
+                   "'edit3d-bench': Edit3D-Bench's layout (metadata.json, {dataset}/{obj}/source_model/model.glb, "
+                   "prompt_1/3d_edit_region.glb, render/mask_XXXX.png, …) with the ground truth as prompt_1/edit.glb")
 
     from .app import add_serve_parser
     from .batch import add_batch_parser
@@ -309,6 +325,11 @@ def _preflight_edit(args) -> None:
     from . import limits
     from .devices import check_device
 
+    given = [o for o, v in (("--masks", args.masks), ("--region-mesh", args.region_mesh), ("--faces", args.faces))
+             if v is not None]
+    if len(given) != 1:
+        raise CliError("say what may change with exactly one of --masks DIR, --region-mesh FILE or --faces FILE"
+                       + (f" (got {' and '.join(given)})" if given else ""))
     if args.masks == "auto":
         if args.regions != "grounded":
             raise CliError("--masks auto finds masks from the source prompt and needs --regions grounded")
@@ -356,12 +377,14 @@ def _cmd_edit(args) -> int:
     if args.edited_views is None and mvdream["skip"] >= mvdream["steps"]:
         raise CliError(f"--skip must be smaller than --steps ({mvdream['steps']}), got {mvdream['skip']}")
     mesh = _need_file(args.mesh, "mesh file")
-    masks_dir = None if args.masks == "auto" else _need_dir(args.masks, "masks folder")
+    masks_dir = None if args.masks in ("auto", None) else _need_dir(args.masks, "masks folder")
+    region_mesh = _need_file(args.region_mesh, "--region-mesh file")
+    faces_file = _need_file(args.faces, "--faces file")
     edited_dir = _need_dir(args.edited_views, "edited views folder")
     regions_dir = None if args.regions in ("change", "grounded") else _need_dir(args.regions, "--regions folder")
     from .safeio import iter_files, staged_file
 
-    inputs = [*_mesh_inputs(mesh)]
+    inputs = [*_mesh_inputs(mesh), *(p for p in (region_mesh, faces_file) if p is not None)]
     for folder in (masks_dir, edited_dir, regions_dir):
         if folder is not None:
             inputs += list(iter_files(folder))
@@ -384,6 +407,14 @@ def _cmd_edit(args) -> int:
     views = render_views(asset)
     render_seconds = time.perf_counter() - t
     masks = None if masks_dir is None else read_masks(masks_dir, views.rig)
+    region = None
+    if region_mesh is not None or faces_file is not None:
+        from .region3d import check_config, load_region, user_masks
+        from .types import GridSpec
+
+        check_config(args.keep_original, args.merge_mode)
+        region = load_region(asset, GridSpec.unit(args.resolution), region_mesh=region_mesh, faces=faces_file)
+        masks = user_masks(region, views, args.mask_dilation)
     edited = None if edited_dir is None else read_views(edited_dir, rig=views.rig, frame=asset.frame)
     if args.regions == "change":
         detector = DETECTORS.create("change")
@@ -392,7 +423,7 @@ def _cmd_edit(args) -> int:
                                     weights_sam=args.weights_sam)
     else:
         detector = GivenRegions(read_masks(regions_dir, views.rig))
-    if masks is None:  # --masks auto: ground the concept that goes away on the original views
+    if masks is None and args.masks == "auto":  # ground the concept that goes away on the original views
         from .segment.concepts import changing_concepts
 
         concept = changing_concepts(args.source, args.target).source_concept
@@ -411,7 +442,7 @@ def _cmd_edit(args) -> int:
                "refine_texture": args.gtr_refine} if config.reconstruct == "gtr" else {}
     reconstructor = RECONSTRUCTORS.create(config.reconstruct, **options)
     result = run_edit(asset, np.asarray(masks), editor, detector, reconstructor, config=config,
-                      source=args.source or "", target=args.target or "", original_views=views)
+                      source=args.source or "", target=args.target or "", original_views=views, region=region)
     with stage:
         written = write_scene(result.meshes, stage.dir / out.name)
     summary = {
@@ -512,6 +543,15 @@ def _cmd_make_case(args) -> int:
 
     mesh = args.mesh if args.mesh in BUNDLED else _need_file(args.mesh, "mesh file")
     out = Path(args.out)
+    if args.layout == "edit3d-bench":
+        from .gtedit.edit3d import METADATA, make_bench_case
+
+        stage = staged_folder(out, force=args.force, names=[METADATA],
+                              inputs=_mesh_inputs(mesh) if isinstance(mesh, Path) else [])
+        with stage:
+            info = make_bench_case(mesh, args.kind, stage.dir, part=args.part, seed=args.seed)
+        print(f"wrote an Edit3D-Bench case to {out}: {info.kind} of {info.part or 'a new object'} in {info.mesh}")
+        return 0
     files = [v for v in LAYOUT.values() if "." in Path(v).name]
     stage = staged_folder(out, force=args.force, names=files,
                           inputs=_mesh_inputs(mesh) if isinstance(mesh, Path) else [])
@@ -536,7 +576,19 @@ def _cmd_batch(args) -> int:
     return run_batch(args)
 
 
-COMMANDS = {"render": _cmd_render, "edit": _cmd_edit, "demo": _cmd_demo, "eval": _cmd_eval, "bench": _cmd_bench,
+def _cmd_blender_addon(args) -> int:
+    from .blender import blender_addon_command
+
+    return blender_addon_command(args)
+
+
+def _cmd_edit3d_bench(args) -> int:
+    from .evaluate.edit3d_bench import edit3d_bench_command
+
+    return edit3d_bench_command(args)
+
+
+COMMANDS = {"blender-addon": _cmd_blender_addon, "edit3d-bench": _cmd_edit3d_bench, "render": _cmd_render, "edit": _cmd_edit, "demo": _cmd_demo, "eval": _cmd_eval, "bench": _cmd_bench,
             "make-case": _cmd_make_case, "batch": _cmd_batch, "serve": _cmd_serve}
 
 

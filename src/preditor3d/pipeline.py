@@ -27,6 +27,7 @@ from .reconstruct import RECONSTRUCTORS, Reconstructor
 from .render import render
 from ._signals import check_interrupted
 from .segment import ChangeDetector, RegionDetector
+from .region3d import Region3D
 from .types import Field, GridSpec, Mask3D, Regions2D, UserMasks, Views
 
 @dataclass
@@ -68,8 +69,13 @@ def render_views(asset: Asset, size: int = 256) -> Views:
 
 def run_edit(asset: Asset, user_masks: np.ndarray, editor: Editor, detector: RegionDetector | None = None,
              reconstructor: Reconstructor | None = None, config: EditConfig = EditConfig(),
-             source: str = "", target: str = "", original_views: Views | None = None) -> EditResult:
-    """Run the method on ``asset`` with the user's masks (4,H,W) and an editor for the 2D step."""
+             source: str = "", target: str = "", original_views: Views | None = None,
+             region: "Region3D | None" = None) -> EditResult:
+    """Run the method on ``asset`` with the user's masks (4,H,W) and an editor for the 2D step. With a 3D
+    ``region`` (:mod:`preditor3d.region3d`) M_i, M_e and the merged field are clipped to it: outside it
+    the output is the input's own triangles."""
+    if region is not None:
+        region.check_run(config)
     detector = detector or ChangeDetector()
     reconstructor = reconstructor or RECONSTRUCTORS.create(config.reconstruct)
     if config.merge_space == "features" and not hasattr(reconstructor, "reconstruct_views"):
@@ -99,6 +105,8 @@ def run_edit(asset: Asset, user_masks: np.ndarray, editor: Editor, detector: Reg
         # 6. Lift the 2D regions to 3D masks M_i (on Field_i) and M_e (on Field_e)
         with clock("lift"):
             m_i, m_e = lift(field_i, field_e, regions, views_i.rig, depth=views_i.depth)
+            if region is not None:
+                m_i, m_e = region.clip_masks(m_i, m_e)
         # 7. Merge (Alg. 1): of the decoded fields, or of GTR's feature grids (V_i from the original views)
         with clock("merge"):
             if config.merge_space == "features":
@@ -106,6 +114,8 @@ def run_edit(asset: Asset, user_masks: np.ndarray, editor: Editor, detector: Reg
                                                  config.merge)
             else:
                 merged, written = merge(field_i, field_e, m_i, m_e, config.merge)
+            if region is not None:
+                merged, written = region.clip_merged(merged, written, field_i)
         # 8. Decode the mesh; keep the original triangles where nothing changed
         with clock("extract"):
             keep = config.keep_original and config.merge.mode != "none"
