@@ -153,14 +153,18 @@ class Camera:
 
     def rays(self) -> tuple[np.ndarray, np.ndarray]:
         """Per-pixel ray origins and unit directions, each (H*W, 3), row-major, through pixel centres."""
-        j, i = np.meshgrid(np.arange(self.width) + 0.5, np.arange(self.height) + 0.5)
         f = self.focal
-        d_cam = np.stack([(j - self.width / 2.0) / f, -(i - self.height / 2.0) / f, -np.ones_like(j)], axis=-1)
-        d_cam = d_cam.reshape(-1, 3)
-        d = d_cam @ self.c2w[:3, :3].T
-        # Per-pixel factor from distance along the ray to depth along the optical axis.
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        o = np.broadcast_to(self.c2w[:3, 3], d.shape).copy()
+        x = (np.arange(self.width) + 0.5 - self.width / 2.0) / f
+        y = -(np.arange(self.height) + 0.5 - self.height / 2.0) / f
+        d_cam = np.empty((self.height, self.width, 3))
+        d_cam[..., 0] = x[None, :]
+        d_cam[..., 1] = y[:, None]
+        d_cam[..., 2] = -1.0
+        d = d_cam.reshape(-1, 3) @ self.c2w[:3, :3].T
+        # A rotation keeps lengths: |d| = √(x² + y² + 1), from the pixel grid.
+        d /= np.sqrt(x[None, :] ** 2 + y[:, None] ** 2 + 1.0).reshape(-1, 1)
+        o = np.empty_like(d)
+        o[:] = self.c2w[:3, 3]
         return o, d
 
     def to_json(self) -> dict[str, Any]:

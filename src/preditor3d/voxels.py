@@ -88,17 +88,27 @@ class Projection:
         return out.astype(images.dtype, copy=False)
 
 
+def _folded(cam) -> np.ndarray:
+    """(3,4) rows giving depth, u·depth and v·depth of a point (x, y, z, 1) for ``cam`` (the camera's
+    projection with its focal length and image centre folded in)."""
+    w2c, f = cam.w2c, float(cam.focal)
+    return np.stack([-w2c[2], f * w2c[0] - cam.width / 2.0 * w2c[2], -f * w2c[1] - cam.height / 2.0 * w2c[2]])[:, :4]
+
+
 def project(points: np.ndarray, rig: Rig, margin: float = 0.0) -> Projection:
-    """Project unit-frame points (P,3) into every view of ``rig`` (the cameras' own arithmetic, in float32).
-    With ``margin`` (pixels), points up to that far outside the image count as inside and look up the
-    nearest border pixel."""
+    """Project unit-frame points (P,3) into every view of ``rig`` (float32 arithmetic). With ``margin``
+    (pixels), points up to that far outside the image count as inside and look up the nearest border
+    pixel."""
     pts = np.asarray(points, dtype=np.float32)
     n, p = len(rig), len(pts)
     row, col = np.empty((n, p), dtype=np.int64), np.empty((n, p), dtype=np.int64)
     inside, depth = np.empty((n, p), dtype=bool), np.empty((n, p), dtype=np.float32)
     for k, cam in enumerate(rig):
-        uv, d = cam.project(pts)
-        u, v = uv[:, 0], uv[:, 1]
+        rows = _folded(cam)
+        duv = pts @ rows[:, :3].T.astype(np.float32) + rows[:, 3].astype(np.float32)  # (P,3)
+        d = duv[:, 0]
+        safe = np.where(np.abs(d) < 1e-12, np.float32(1e-12), d)
+        u, v = duv[:, 1] / safe, duv[:, 2] / safe
         if margin > 0:
             inside[k] = (d > 0) & (u > -margin) & (u < cam.width + margin) & (v > -margin) & (v < cam.height + margin)
         col[k], row[k], depth[k] = np.floor(u), np.floor(v), d
@@ -122,9 +132,7 @@ def project_voxels(spec: GridSpec, flat: np.ndarray, rig: Rig, margin: float = 0
     pixel = np.empty((n, p), dtype=index)
     tables = []
     for cam in rig:
-        w2c, f = cam.w2c, float(cam.focal)
-        # Tables that fold in the focal length and the image centre: u·d and v·d are sums of them.
-        rows = np.stack([-w2c[2], f * w2c[0] - cam.width / 2.0 * w2c[2], -f * w2c[1] - cam.height / 2.0 * w2c[2]])
+        rows = _folded(cam)  # depth, u·depth and v·depth are sums of per-axis terms
         # (x, y) part with the offset, per (i, j) (A² entries), and the z part per k: two gathers a value.
         xy = rows[:, 0, None, None] * axis[:, None] + rows[:, 1, None, None] * axis[None, :] + rows[:, 3, None, None]
         tables.append((xy.reshape(3, -1).astype(np.float32), (rows[:, 2, None] * axis).astype(np.float32)))
