@@ -205,7 +205,7 @@ def test_local_batch_failures_duplicates_and_resume(lib, tmp_path):
              recipe("remove", edited_views="broken_views", out="broken.glb"),     # 4 fails in the edit
              recipe("remove", options={"resolutoin": 64}),                        # 5 fails its check
              {"mesh": "remove/original.glb", "region_mesh": "remove/region.glb",
-              "edited_views": "remove/views/edited"},                              # 6 not supported yet
+              "edited_views": "remove/views/edited", "options": RES},              # 6 runs (edit --region-mesh)
              recipe("remove", options={**RES, "merge": "none"}, out="user.glb"),  # 7 would replace a user file
              "not json",                                                          # 8
              {"mesh": "remove/original.glb", "masks": "remove/masks", "source": "a cartoon character",
@@ -214,13 +214,12 @@ def test_local_batch_failures_duplicates_and_resume(lib, tmp_path):
     jobs = write_jobs(lib / "batch.jsonl", lines)
     code, s = run(jobs, out)
     assert code == EXIT_FAILED
-    assert s["counts"] == {"done": 2, "skipped": 0, "failed": 5, "failed_earlier": 0, "invalid_lines": 1,
+    assert s["counts"] == {"done": 3, "skipped": 0, "failed": 4, "failed_earlier": 0, "invalid_lines": 1,
                            "duplicates": 1}
     assert s["duplicates"] == [{"line": 3, "same_as_line": 1, "id": s["results"][0]["id"]}]
     errors = {f["line"]: f["error"] for f in s["failures"]}
     assert errors[4].startswith("missing view image") and "view_3.png" in errors[4]
     assert errors[5] == "options: unknown edit option 'resolutoin' (did you mean 'resolution'?)"
-    assert errors[6].startswith("'region_mesh' input is not supported yet")
     assert errors[7].endswith("already exists and was not written by this batch; pass --force to replace it")
     assert errors[8].startswith("not valid JSON") and all("\n" not in e for e in errors.values())
     assert errors[9].startswith("missing model weights for ashawkey/mvdream-sd2.1-diffusers")
@@ -228,7 +227,7 @@ def test_local_batch_failures_duplicates_and_resume(lib, tmp_path):
     # done jobs: outputs in place, hashes in the manifest, per-stage seconds, a log
     m = manifest(out)
     done = {e["line"]: e for e in m.values() if e["status"] == "done"}
-    assert sorted(done) == [1, 2] and {e["line"] for e in m.values() if e["status"] == "failed"} == {4, 5, 6, 9}
+    assert sorted(done) == [1, 2, 6] and {e["line"] for e in m.values() if e["status"] == "failed"} == {4, 5, 9}
     assert [e["learned"] for e in m.values() if e["line"] == 9] == [True]  # ran in the learned-stage worker
     for e in done.values():
         for rel, info in e["outputs"].items():
@@ -236,7 +235,7 @@ def test_local_batch_failures_duplicates_and_resume(lib, tmp_path):
         assert set(e["seconds"]) >= {"field", "reconstruct", "merge", "extract"}
         assert (out / "logs" / f"{e['id']}.log").read_text().count("\"seconds\"") == 1
     assert sorted(done[2]["outputs"])[0:2] == ["copy.mtl", "copy.obj"]
-    assert s["stages"]["field"]["count"] == 2 and s["stages"]["field"]["p95"] >= s["stages"]["field"]["p50"] > 0
+    assert s["stages"]["field"]["count"] == 3 and s["stages"]["field"]["p95"] >= s["stages"]["field"]["p50"] > 0
     assert "| done | skipped" in (out / "summary.md").read_text()
     assert not list(out.glob(".preditor3d-*"))  # no staging folder left
     # the batch output is what `preditor3d edit` writes for the same recipe
@@ -250,17 +249,17 @@ def test_local_batch_failures_duplicates_and_resume(lib, tmp_path):
     # again: nothing runs (no worker starts); failed jobs are not retried
     stamp = {p: p.stat().st_mtime_ns for p in out.iterdir() if p.is_file() and p.suffix not in (".json", ".md")}
     code, s2 = run(jobs, out)
-    # failed now: the checks (typo, region_mesh: made each run) and the folder conflict (never recorded)
-    assert s2["counts"] == {"done": 0, "skipped": 2, "failed": 3, "failed_earlier": 2, "invalid_lines": 1,
+    # failed now: the check (the typo: made each run) and the folder conflict (never recorded)
+    assert s2["counts"] == {"done": 0, "skipped": 3, "failed": 2, "failed_earlier": 2, "invalid_lines": 1,
                             "duplicates": 1}
-    assert s2["engine"] == "none" and s2["stages"]["field"]["count"] == 2  # the batch's, over both runs
+    assert s2["engine"] == "none" and s2["stages"]["field"]["count"] == 3  # the batch's, over both runs
     assert {p: p.stat().st_mtime_ns for p in stamp} == stamp
     # a damaged output (as if half-written) is made again; --retry-failed runs the failed job again;
     # --force replaces the user's file
     glb = out / done[1]["out"]
     glb.write_bytes(glb.read_bytes()[:100])
     code, s3 = run(jobs, out, retry_failed=True, force=True)
-    assert s3["counts"] == {"done": 2, "skipped": 1, "failed": 4, "failed_earlier": 0, "invalid_lines": 1,
+    assert s3["counts"] == {"done": 2, "skipped": 2, "failed": 3, "failed_earlier": 0, "invalid_lines": 1,
                             "duplicates": 1}
     assert sha(glb) == manifest(out)[done[1]["id"]]["outputs"][done[1]["out"]]["sha256"]
     assert len(load_asset(out / "user.glb").faces) > 0 and manifest(out)[s3["results"][5]["id"]]["status"] == "done"
