@@ -249,6 +249,17 @@ class Checkpoint:
         return DamagedWeightsError(one_line(
             f"{path} {problem}; {fix} with `huggingface-cli download {self.repo_id}{rel}`"))
 
+    def check_state_dict(self, path: Path, what: str, state: dict[str, Any], expected: dict[str, Any]) -> None:
+        """Refuse ``state`` unless it has exactly ``expected``'s tensor names and shapes (a model built on
+        the meta device gives them): one line counting what is missing, unexpected or of another shape."""
+        missing = [k for k in expected if k not in state]
+        unexpected = [k for k in state if k not in expected]
+        wrong = [k for k in expected if k in state and tuple(getattr(state[k], "shape", ())) != tuple(expected[k].shape)]
+        if missing or unexpected or wrong:
+            raise self.damaged(path, f"does not hold {what}: {len(missing)} missing (e.g. {missing[:3]}), "
+                               f"{len(unexpected)} unexpected (e.g. {unexpected[:3]}), {len(wrong)} with other "
+                               f"shapes (e.g. {wrong[:3]})")
+
     def _raise(self, path: Path, why: _Problem) -> DamagedWeightsError:
         return self.damaged(path, why.problem, why.fix)
 

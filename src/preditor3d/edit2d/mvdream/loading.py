@@ -232,14 +232,7 @@ def load_unet(source: str | Path, device: "torch.device | str" = "cpu", dtype: "
     described_by = (file.parent / "config.json") if Path(source).is_dir() else file
     with ck.loading(described_by.relative_to(ck.root).as_posix(), "MVDream's UNet"), torch.device("meta"):
         unet = MultiViewUNet(config)
-    expected = unet.state_dict()
-    missing = [k for k in expected if k not in state]
-    unexpected = [k for k in state if k not in expected]
-    wrong = [k for k in expected if k in state and tuple(getattr(state[k], "shape", ())) != tuple(expected[k].shape)]
-    if missing or unexpected or wrong:
-        raise ck.damaged(file, f"does not hold MVDream's UNet layout: {len(missing)} missing (e.g. {missing[:3]}), "
-                         f"{len(unexpected)} unexpected (e.g. {unexpected[:3]}), {len(wrong)} with other shapes "
-                         f"(e.g. {wrong[:3]})")
+    ck.check_state_dict(file, "MVDream's UNet layout", state, unet.state_dict())
     unet.load_state_dict(state, strict=True, assign=True)
     return unet.to(device=device, dtype=dtype or torch.float32)
 

@@ -63,16 +63,6 @@ def _state_dicts(path: Path, ck: Checkpoint) -> tuple[dict[str, Any], dict[str, 
     return root["generator"], root["field"]
 
 
-def _check_layout(ck: Checkpoint, path: Path, what: str, state: dict[str, Any], expected: dict[str, Any]) -> None:
-    missing = [k for k in expected if k not in state]
-    unexpected = [k for k in state if k not in expected]
-    wrong = [k for k in expected if k in state and tuple(getattr(state[k], "shape", ())) != tuple(expected[k].shape)]
-    if missing or unexpected or wrong:
-        raise ck.damaged(path, f"does not hold GTR's {what}: {len(missing)} missing (e.g. {missing[:3]}), "
-                         f"{len(unexpected)} unexpected (e.g. {unexpected[:3]}), {len(wrong)} with other shapes "
-                         f"(e.g. {wrong[:3]})")
-
-
 def build(config: "GTRConfig | None" = None, device: "torch.device | str | None" = None
           ) -> tuple["TriplaneGenerator", "TriplaneField"]:
     """The two networks of ``config`` (the release's by default), random-initialised; ``device="meta"``
@@ -100,8 +90,8 @@ def load_gtr(weights: str | Path | None = None, device: "torch.device | str" = "
     ck = Checkpoint(path.parent, GTR_WEIGHTS.repo_id)
     gen_state, field_state = _state_dicts(path, ck)
     generator, field = build(config, device="meta")
-    _check_layout(ck, path, "generator (GeneratorV3)", gen_state, generator.state_dict())
-    _check_layout(ck, path, "field (BaseNeRF)", field_state, field.state_dict())
+    ck.check_state_dict(path, "GTR's generator (GeneratorV3)", gen_state, generator.state_dict())
+    ck.check_state_dict(path, "GTR's field (BaseNeRF)", field_state, field.state_dict())
     with ck.loading(path.name, "GTR's generator and field"):
         generator.load_state_dict(gen_state, strict=True, assign=True)
         field.load_state_dict(field_state, strict=True, assign=True)
