@@ -8,11 +8,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from conftest import BUNDLED, CHARACTER, COW, DUCK
 from PIL import Image
 
-from conftest import BUNDLED, CHARACTER, COW, DUCK
-from preditor3d.asset import (DEFAULT_ALBEDO, MeshError, Part, asset_from_parts, linear_to_srgb, load_asset,
-                              srgb_to_linear, vertex_colors_for_gltf, write_scene)
+from preditor3d.asset import (
+    DEFAULT_ALBEDO,
+    MeshError,
+    Part,
+    asset_from_parts,
+    linear_to_srgb,
+    load_asset,
+    srgb_to_linear,
+    vertex_colors_for_gltf,
+    write_scene,
+)
 from preditor3d.cameras import Camera, Rig
 from preditor3d.render import render
 from preditor3d.types import Frame
@@ -382,3 +391,20 @@ def test_unit_frame_maps_back_to_the_parts_exactly():
     np.testing.assert_array_equal(asset.faces, np.concatenate([a.faces, b.faces + len(a.vertices)]))
     np.testing.assert_array_equal(asset.face_part, np.repeat([0, 1], [len(a.faces), len(b.faces)]))
     assert np.abs(asset.vertices).max() == pytest.approx(0.5)  # largest extent 1, centred
+
+
+def test_skinned_parts_load_where_their_skin_puts_them_at_rest():
+    """The robot's hands are skinned: the glTF spec ignores a skinned mesh's node transform, so they are
+    placed by their skin (as Blender and three.js show them), not where trimesh's scene graph puts them."""
+    from preditor3d.document import read_document, scene_meshes
+
+    robot = BUNDLED / "robot" / "RobotExpressive.glb"
+    asset = load_asset(robot)
+    posed = scene_meshes(read_document(robot))
+    raw = trimesh.load(robot, force="scene", process=False)
+    for name in ("HandR_1", "HandL_2"):
+        part = asset.parts[asset.part_names.index(name)].mesh
+        same = [m for m in posed if len(m.vertices) == len(part.vertices)]
+        assert min(np.abs(m.vertices - part.vertices).max() for m in same) < 1e-6
+        node_placed = raw.geometry[raw.graph[name][1]].copy().apply_transform(raw.graph[name][0])
+        assert np.abs(node_placed.vertices - part.vertices).max() > 0.1  # where trimesh alone puts it

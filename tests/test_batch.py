@@ -91,7 +91,7 @@ def test_bad_lines_give_one_line_errors(lib):
               3: "'mesh' not found: ", 4: "unknown key 'mask' (did you mean 'masks'?)",
               5: "give exactly one of 'masks'", 6: "give exactly one of 'masks' (a folder, or \"auto\"), "
               "'region_mesh' or 'faces'; got masks, faces", 7: "give both 'source' and 'target' prompts",
-              8: "'out' must be a file name inside --out", 9: "'out' must end in .glb, .obj or .ply",
+              8: "'out' must be a file name inside --out", 9: "'out' must end in .glb, .gltf, .obj or .ply",
               10: "'masks' " + str(lib / "remove" / "original.glb") + " is a file, not a folder"}
     assert sorted(got) == sorted(expect)
     for n, text in expect.items():

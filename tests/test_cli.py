@@ -143,7 +143,7 @@ def test_edit_writes_a_glb_and_prints_seconds(case, tmp_path, capsys):
     assert summary["faces"].get("antenna", 0) < 10 and "torso" in summary["faces"]  # (120 before)
     assert out.is_file() and sorted(p.name for p in out.parent.iterdir()) == ["edited.glb"]
     back = load_asset(out)
-    assert {"arm-left", "arm-right", "edited_region"} <= set(back.part_names)
+    assert {"arm-left", "arm-right", "preditor3d_edited_region"} <= set(back.part_names)  # the patch node
     if "antenna" in back.part_names:  # only faces hidden inside the torso may remain (its base cap)
         ref = load_asset(case["mesh"])
         torso = ref.parts[ref.part_names.index("torso")].mesh
@@ -226,7 +226,7 @@ def test_edit_bad_options(case, tmp_path, capsys):
     base = ["edit", case["mesh"], "--masks", case["masks"]]
     expect_error(base + ["--out", out], capsys, out, case["root"], "give the edit")
     expect_error(base + ["--edited-views", case["edited"], "--out", tmp_path / "out.fbx"], capsys,
-                 tmp_path / "out.fbx", case["root"], "--out must end in .glb, .obj or .ply")
+                 tmp_path / "out.fbx", case["root"], "--out must end in .glb, .gltf, .obj or .ply")
     expect_error(["edit", case["mesh"], "--masks", "auto", "--edited-views", case["edited"], "--out", out],
                  capsys, out, case["root"], "--regions grounded")
     expect_error(base + ["--edited-views", case["edited"], "--out", case["mesh"]], capsys,

@@ -322,7 +322,7 @@ def test_demo_resolution_beyond_memory(u, capsys, monkeypatch):
 OUT_CASES = {
     "existing-folder": (lambda u: (u.tmp / "folder.glb").mkdir() or u.tmp / "folder.glb", ["is a folder"]),
     "under-a-file": (lambda u: u.cow / "sub" / "out.glb", ["cow.obj", "is a file, not a folder"]),
-    "wrong-suffix": (lambda u: u.tmp / "out.fbx", ["--out must end in .glb, .obj or .ply", "out.fbx"]),
+    "wrong-suffix": (lambda u: u.tmp / "out.fbx", ["--out must end in .glb, .gltf, .obj or .ply", "out.fbx"]),
     "no-suffix": (lambda u: u.tmp / "out", ["--out must end in"]),
     "mask-name": (lambda u: u.masks / "view_0.png", ["--out must end in"]),
     "the-input": (lambda u: u.cow, ["would overwrite the input", "cow.obj", "not even with --force"]),

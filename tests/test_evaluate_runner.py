@@ -59,6 +59,21 @@ def test_ablation_table_lists_every_run(scores):
     assert all(s.case in table for s in scores) and "| average |" in table
 
 
+def test_score_reconstruction_fit_beats_the_hull_on_an_added_ball(tmp_path):
+    """A ball added on top of the truck: fit's region is closer to the truth than carving's hull, on the
+    editing grid and from novel views (45°, from above); visibility and colour lifting both find it."""
+    from preditor3d.evaluate.runner import run_reconstruction_bench
+    from preditor3d.gtedit.shapes import make_shape_cases
+
+    case = load_case(make_shape_cases(tmp_path, meshes=["truck"], shapes=("sphere",), size=128)[0].dir)
+    recon, rows = run_reconstruction_bench([case], resolution=64, figure_cases=1)
+    carve, fit = (next(r for r in recon if r.reconstruct == b) for b in ("carve", "fit"))
+    assert fit.chamfer_inside_gt_e3 < carve.chamfer_inside_gt_e3
+    assert fit.iou_between > carve.iou_between and fit.iou_above >= carve.iou_above
+    assert carve.mask_iou_visibility > 0.5 and carve.mask_iou_colour > 0.5
+    assert [label for label, _ in rows] == [f"{case.dir.name}: {x}" for x in ("truth", "carve", "fit")]
+
+
 def test_restricted_chamfer_of_a_mesh_with_itself_is_zero():
     asset = load_asset(__import__("preditor3d.gtedit", fromlist=["bundled_mesh"]).bundled_mesh("alien"))
     ref, samples = SurfaceRef.of(asset), surface_samples(asset, n=2000)
@@ -72,8 +87,15 @@ def test_bench_command_writes_its_report(tmp_path, capsys):
     rc = main(["bench", "--quick", "--out", str(tmp_path), "--resolution", "64", "--merge", "none", "average",
                "--regions", "change"])
     assert rc == 0, capsys.readouterr().err
-    for name in ("bench.md", "bench.json", "index.html", "ablation.png"):
+    for name in ("bench.md", "bench.json", "bench_reconstruction.json", "index.html", "ablation.png",
+                 "novel_views.png"):
         assert (tmp_path / name).is_file()
     rows = json.loads((tmp_path / "bench.json").read_text())
     assert {r["merge"] for r in rows} == {"none", "average"}
-    assert "CLIP metrics skipped" in (tmp_path / "bench.md").read_text()
+    md = (tmp_path / "bench.md").read_text()
+    assert "CLIP metrics skipped" in md
+    assert "## Reconstruction" in md and "## Lifting" in md and "novel_views.png" in (tmp_path / "index.html").read_text()
+    recon = json.loads((tmp_path / "bench_reconstruction.json").read_text())
+    assert {r["reconstruct"] for r in recon} == {"carve", "fit"}
+    assert all(0 <= r["iou_between"] <= 1 and r["chamfer_inside_gt_e3"] >= 0 for r in recon)
+    assert any(r["mask_iou_colour"] is not None for r in recon)

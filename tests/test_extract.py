@@ -1,17 +1,38 @@
 """Extraction and assembly: unchanged fields give back the input's own triangles; a local change replaces
-only the faces there; written GLBs pass the Khronos validator and re-open with trimesh."""
+only the faces there, seamlessly; the patch is light and textured; written GLBs pass the Khronos
+validator and re-open with trimesh."""
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import trimesh
-
 from conftest import CHARACTER, coloured, point_mesh_distance
-from preditor3d.asset import Part, asset_from_parts, linear_to_srgb, load_asset, srgb_to_linear, write_scene
-from preditor3d.extract import assemble, changed_region, decode_unit_mesh, faces_in
+from scipy import ndimage
+
+from preditor3d.asset import (
+    Part,
+    asset_from_parts,
+    linear_to_srgb,
+    load_asset,
+    srgb_to_linear,
+    write_scene,
+)
+from preditor3d.extract import (
+    ExtractConfig,
+    assemble,
+    changed_region,
+    decode_unit_mesh,
+    faces_in,
+)
+from preditor3d.extract.cut import added_open_edges, open_edges
 from preditor3d.fields import from_mesh
 from preditor3d.types import Field, GridSpec, Mask3D
+
+#: The patch an artist gets with --seamless --simplify --patch-colors texture (the defaults are the fast path).
+FULL = ExtractConfig(patch_colors="texture", seamless=True, simplify=True)
 
 
 def fine_box(extents=(2.0, 1.2, 1.6), offset=(3.0, -1.0, 0.5)) -> trimesh.Trimesh:
@@ -49,7 +70,7 @@ def test_unchanged_field_gives_back_the_original_parts():
     field = from_mesh(asset, spec)
     copy = Field(spec, field.sdf.copy(), field.color.copy(), field.trunc)
     for merged in (field, copy):
-        meshes, region = assemble(asset, merged, field)
+        meshes, region = assemble(asset, merged, field, config=FULL)
         assert region.count == 0
         assert list(meshes) == list(asset.part_names)  # no decoded patch
         for part in asset.parts:
@@ -61,25 +82,25 @@ def test_a_corner_change_replaces_only_the_faces_there(box_case):
     occ = np.argwhere(field.sdf < 0)
     corner = occ[np.argmax(occ.sum(axis=1))]  # the solid's (+,+,+) corner
     merged = notch(field, corner, 6)
-    meshes, region = assemble(asset, merged, field)
+    meshes, region = assemble(asset, merged, field, config=FULL)
     assert set(meshes) == {"box", "edited_region"}
     kept, patch = meshes["box"], meshes["edited_region"]
     original = asset.parts[0].mesh
-    # the kept faces are original triangles, untouched
-    orig_tris = triangles(original)
-    kept_tris = triangles(kept)
-    assert kept_tris <= orig_tris
-    dropped = len(original.faces) - len(kept.faces)
-    assert 0 < dropped < 0.1 * len(original.faces)
-    # exactly the faces whose centroid lies in the decoded region were dropped
-    in_region = faces_in(region, asset.vertices[asset.faces].mean(axis=1))
-    assert in_region.sum() == dropped
+    stats = meshes.stats
+    cut = meshes.cuts[0]
+    # faces away from the cut are the original triangles, untouched; the ones the cut crosses are split
+    assert stats["kept_identical"] == cut.whole.sum() and stats["kept_identical"] + stats["split"] + \
+        stats["dropped"] == len(original.faces)
+    assert 0 < stats["split"] + stats["dropped"] < 0.1 * len(original.faces)
+    assert triangles(kept) & triangles(original) == triangles(original.submesh([np.flatnonzero(cut.whole)],
+                                                                               append=True))
     # region: around the notch only
     idx = np.argwhere(region.data)
     assert (np.abs(idx - corner).max(axis=1) <= 6 + 2 + 1).all()
-    # the patch lies in the region, in the input's frame
+    # the patch lies in the region (grown by the smoothing of the cut), in the input's frame
     unit_patch = asset.frame.to_unit(patch.vertices)
-    assert faces_in(Mask3D(spec, region.data), unit_patch[patch.faces].mean(axis=1)).all()
+    grown = Mask3D(spec, ndimage.binary_dilation(region.data, iterations=1))
+    assert faces_in(grown, unit_patch[patch.faces].mean(axis=1)).all()
     # and on the notched box: within a voxel of the new surface (input frame: voxel / scale)
     h_in = spec.voxel_size / asset.frame.scale
     lo, hi = original.bounds
@@ -87,7 +108,10 @@ def test_a_corner_change_replaces_only_the_faces_there(box_case):
     q = np.maximum(np.maximum(lo - patch.vertices, patch.vertices - hi), 0)
     outside_box = np.linalg.norm(q, axis=1)
     assert outside_box.max() < h_in  # never outside the original box
-    assert (patch.vertices >= cut_lo - h_in).any(axis=1).all()
+    assert (patch.vertices >= cut_lo - 2 * h_in).any(axis=1).all()
+    # seamless: the box was closed, and so is the output (kept triangles and patch share the cut line)
+    assert added_open_edges([original], [kept, patch], tol=1e-9) == 0
+    assert not open_edges([kept, patch], tol=1e-9)
 
 
 def test_decode_everything_without_keep_original(box_case):
@@ -110,7 +134,8 @@ def test_decoded_colours_survive_a_glb_round_trip(box_case, tmp_path):
     color = field.color.copy()
     block = tuple(slice(c - 5, c + 3) for c in corner)
     color[block] = new
-    meshes, region = assemble(asset, Field(spec, field.sdf, color, field.trunc), field)
+    meshes, region = assemble(asset, Field(spec, field.sdf, color, field.trunc), field,
+                              config=ExtractConfig(patch_colors="vertex", patch_faces=10 ** 9))  # not simplified
     assert region.count > 0 and "edited_region" in meshes
     out = tmp_path / "out.glb"
     write_scene(meshes, out)
@@ -170,7 +195,7 @@ def test_character_output_validates_as_gltf(tmp_path, gltf_validator):
     pts = asset.vertices[asset.faces[asset.face_part == antenna]].reshape(-1, 3)
     idx = spec.to_index(pts.mean(axis=0, keepdims=True))[0]
     merged = notch(field, idx, 8)  # remove most of the antenna
-    meshes, region = assemble(asset, merged, field)
+    meshes, region = assemble(asset, merged, field, config=FULL)
     assert "edited_region" in meshes or "antenna" not in meshes or len(meshes["antenna"].faces) < 120
     untouched = [p for p in asset.parts if p.name in meshes and meshes[p.name] is p.mesh]
     assert len(untouched) >= 3
@@ -196,3 +221,99 @@ def test_face_centroids_match_the_triangle_mean():
 
     m = trimesh.creation.icosphere(subdivisions=2)
     np.testing.assert_array_equal(face_centroids(m.vertices, m.faces, chunk=17), m.vertices[m.faces].mean(axis=1))
+
+
+def _sphere_case(resolution: int = 48):
+    sphere = coloured(trimesh.creation.icosphere(subdivisions=4, radius=0.8), (40, 160, 90))
+    asset = asset_from_parts([Part("ball", sphere)])
+    spec = GridSpec.unit(resolution)
+    field = from_mesh(asset, spec)
+    top = spec.to_index(np.array([[0.0, 0.5, 0.0]]))[0]
+    sdf = field.sdf.copy()
+    sdf[top[0] - 4:top[0] + 5, top[1] - 3:, top[2] - 4:top[2] + 5] = field.trunc  # flatten the top
+    color = field.color.copy()
+    color[top[0] - 6:top[0] + 7, top[1] - 6:, top[2] - 6:top[2] + 7] = (0.9, 0.1, 0.1)
+    return asset, spec, field, Field(spec, sdf, color, field.trunc)
+
+
+@pytest.fixture(scope="module")
+def sphere_case():
+    return _sphere_case()
+
+
+def test_seamless_cut_keeps_a_closed_surface_closed(sphere_case):
+    asset, spec, field, merged = sphere_case
+    meshes, _ = assemble(asset, merged, field, config=FULL)
+    ball = asset.parts[0].mesh
+    assert not open_edges([ball], tol=1e-9)
+    assert not open_edges(list(meshes.values()), tol=1e-9)  # no crack along the cut
+    st = meshes.stats
+    assert st["split"] > 0 and st["stretches_zipped"] >= 1
+    assert st["kept_identical"] + st["split"] + st["dropped"] == len(ball.faces)
+    # the kept vertices are the input's own, bit for bit; the new ones lie on the input's triangles
+    kept = meshes["ball"]
+    orig = {v.tobytes() for v in np.asarray(ball.vertices)}
+    is_orig = np.array([v.tobytes() in orig for v in np.asarray(kept.vertices)])
+    assert is_orig.sum() >= len(np.unique(ball.faces[meshes.cuts[0].whole]))
+    d = point_mesh_distance(kept.vertices[~is_orig], ball)
+    assert d.max() < 1e-9
+    # without the stitching the old crack is back
+    loose, _ = assemble(asset, merged, field, config=replace(FULL, seamless=False))
+    assert added_open_edges([ball], list(loose.values()), tol=1e-9) > 0
+
+
+def test_patch_is_light_and_within_half_a_voxel(sphere_case):
+    from preditor3d.extract import marching_cubes
+    from preditor3d.fields.grid import dilate_local
+
+    asset, spec, field, merged = sphere_case
+    meshes, region = assemble(asset, merged, field, config=FULL)
+    st = meshes.stats
+    patch = meshes.patch
+    assert st["simplified_faces"] < 0.5 * st["decoded_faces"]
+    assert st["simplification_error_voxels"] <= 0.5
+    # independently: the patch's own vertices lie within half a voxel (and a little for sampling) of the
+    # full-resolution decoded surface
+    dense = marching_cubes(merged, dilate_local(region.data, 4))
+    own = asset.frame.to_unit(patch.vertices[~patch.seam])
+    assert point_mesh_distance(own, dense).max() <= 0.55 * spec.voxel_size
+    # the user's own count wins
+    few, _ = assemble(asset, merged, field, config=replace(FULL, patch_faces=40))
+    assert few.stats["simplified_faces"] <= 2 * 40 < st["simplified_faces"]  # as close as the pieces allow
+
+
+def test_textured_patch_bakes_the_field_colour(sphere_case):
+    from preditor3d.asset import bilinear
+
+    asset, spec, field, merged = sphere_case
+    meshes, _ = assemble(asset, merged, field, config=FULL)
+    mesh = meshes["edited_region"]
+    assert isinstance(mesh.visual, trimesh.visual.TextureVisuals)
+    mat = mesh.visual.material
+    assert isinstance(mat, trimesh.visual.material.PBRMaterial) and list(mat.baseColorFactor) == [255] * 4
+    patch = meshes.patch
+    tex = patch.texture.astype(np.float32) / 255.0
+    got = bilinear(tex, patch.uv.astype(np.float32))
+    from preditor3d.fields.grid import trilinear
+
+    want = np.clip(trilinear(merged.color, spec, asset.frame.to_unit(patch.vertices)), 0, 1)
+    err = np.abs(got - want).max(axis=1)
+    assert np.median(err) < 3 / 255 and np.quantile(err, 0.95) < 0.08
+    # the red top is red in the texture
+    top = spec.to_index(np.array([[0.0, 0.5, 0.0]]))[0]
+    idx = spec.to_index(asset.frame.to_unit(patch.vertices))
+    deep = (np.abs(idx[:, [0, 2]] - top[[0, 2]]).max(axis=1) <= 4) & (idx[:, 1] >= top[1] - 4)
+    assert deep.sum() > 10
+    np.testing.assert_allclose(got[deep], np.broadcast_to([0.9, 0.1, 0.1], (deep.sum(), 3)), atol=2 / 255)
+
+
+def test_vertex_colour_patch_and_config_checks(sphere_case):
+    asset, spec, field, merged = sphere_case
+    meshes, _ = assemble(asset, merged, field, config=replace(FULL, patch_colors="vertex"))
+    mesh = meshes["edited_region"]
+    assert isinstance(mesh.visual, trimesh.visual.ColorVisuals) and mesh.visual.kind == "vertex"
+    assert meshes.patch.texture is None and meshes.patch.colors.shape == (len(mesh.vertices), 3)
+    for bad, msg in (({"patch_faces": 2}, "patch_faces"), ({"patch_colors": "uv"}, "patch_colors"),
+                     ({"max_error_voxels": 0}, "max_error_voxels")):
+        with pytest.raises(ValueError, match=msg):
+            ExtractConfig(**bad)

@@ -64,7 +64,9 @@ def test_removal_keeps_the_rest_exactly(hat_removal):
     kept = meshes["body"]
     assert len(kept.faces) >= 0.9 * len(body.faces)
     orig_tris = {tuple(t.ravel()) for t in body.vertices[body.faces]}
-    assert all(tuple(t.ravel()) in orig_tris for t in kept.vertices[kept.faces])  # identical triangles
+    cut = meshes.cuts.get(asset.part_names.index("body"))
+    split = 0 if cut is None else len(cut.faces)  # the faces the cut split (none without --seamless)
+    assert sum(tuple(t.ravel()) not in orig_tris for t in kept.vertices[kept.faces]) <= split  # identical
     # faces far from the hat are all kept
     hat = asset.parts[asset.part_names.index("hat")].mesh
     far = body.triangles_center[:, 1] < hat.bounds[0, 1] - 0.15

@@ -195,8 +195,13 @@ def load_asset(path: str | Path, frame: Frame | None = None) -> Asset:
     except Exception as exc:  # trimesh raises many kinds on corrupt input
         raise MeshError(f"cannot read {path.name}: it is damaged or not a valid {path.suffix[1:].upper()} file "
                         f"({type(exc).__name__}: {exc})".splitlines()[0]) from None
-    return asset_from_parts(flatten_parts(scene), frame=frame, path=path,
-                            gltf=path.suffix.lower() in (".glb", ".gltf"))
+    parts = flatten_parts(scene)
+    gltf = path.suffix.lower() in (".glb", ".gltf")
+    if gltf:  # skinned meshes where a viewer shows them at rest, not where trimesh puts them
+        from .document import rest_pose_parts
+
+        parts = rest_pose_parts(path, parts)
+    return asset_from_parts(parts, frame=frame, path=path, gltf=gltf)
 
 
 def asset_from_parts(parts: list[Part], frame: Frame | None = None, path: Path | None = None,

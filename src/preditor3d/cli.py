@@ -25,7 +25,7 @@ from pathlib import Path  # noqa: E402
 
 EXIT_USAGE = 2
 EXIT_INTERNAL = 1
-MESH_SUFFIXES_OUT = (".glb", ".obj", ".ply")
+MESH_SUFFIXES_OUT = (".glb", ".gltf", ".obj", ".ply")
 
 
 class CliError(Exception):
@@ -89,6 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .config import EditConfig
     from .edit2d.mvdream.config import MVDreamEditConfig
     from .evaluate.config import EvalConfig
+    from .extract.config import ExtractConfig
     from .merge.config import MODES, MergeConfig
     from .options import Opt, add_options, default_of
 
@@ -162,8 +163,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --masks auto: grow (or, if negative, shrink) the found masks by this many pixels")
     add_options(e, MergeConfig, [Opt("mode", flag="--merge"), Opt("dilation", type=_int_range(0, 32)),
                                  Opt("theta", type=_float_range(0.0, 1.0))], dest_prefix=MERGE)
-    add_options(e, EditConfig, [Opt("resolution", type=res, metavar="A"), "reconstruct", "merge_space",
+    add_options(e, EditConfig, [Opt("resolution", type=res, metavar="A"), "reconstruct", "lift", "merge_space",
                                 "keep_original", "cache"])
+    add_options(e, ExtractConfig, ["patch_colors", "seamless", "simplify",
+                                   Opt("patch_faces", type=_int_range(4, 10 ** 8), metavar="N")])
     e.add_argument("--weights-gtr", metavar="PATH", help="GTR's ckpt.pth (or its folder) from snap-research/gtr, "
                    "for --reconstruct gtr (Snap Inc. Non-Commercial License: non-commercial research use only)")
     e.add_argument("--gtr-refine", action="store_true", help="with --reconstruct gtr: GTR's per-object texture "
@@ -210,6 +213,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--clip-weights", metavar="PATH", help="CLIP weights for the direction metrics")
     b.add_argument("--quick", action="store_true", help="a small subset of cases (for a smoke run; your "
                    "--meshes are all kept)")
+    b.add_argument("--reconstruct", nargs="+", default=["carve", "fit"], choices=("carve", "fit"),
+                   help="reconstruction backends compared on the add and replace cases")
+    b.add_argument("--shapes", action=argparse.BooleanOptionalAction, default=None,
+                   help="also compare them on curved shapes added to the bundled meshes (default: unless --quick)")
 
     from .blender import add_blender_addon_parser
     from .evaluate.edit3d_bench import add_edit3d_bench_parser
@@ -372,7 +379,7 @@ def _cmd_edit(args) -> int:
 
     out = Path(args.out)
     if out.suffix.lower() not in MESH_SUFFIXES_OUT:
-        raise CliError(f"--out must end in .glb, .obj or .ply, got {out.name!r}")
+        raise CliError(f"--out must end in .glb, .gltf, .obj or .ply, got {out.name!r}")
     mvdream = option_values(MVDreamEditConfig, args, MVDREAM)
     if args.edited_views is None and mvdream["skip"] >= mvdream["steps"]:
         raise CliError(f"--skip must be smaller than --steps ({mvdream['steps']}), got {mvdream['skip']}")
@@ -435,7 +442,10 @@ def _cmd_edit(args) -> int:
     else:
         editor = EDITORS.create("mvdream", weights=args.weights, device=args.device, dtype=args.dtype,
                                 base_weights=args.base_weights, **mvdream)
-    config = from_args(EditConfig, args, merge=from_args(MergeConfig, args, MERGE), progress=_progress(args))
+    from .extract.config import ExtractConfig
+
+    config = from_args(EditConfig, args, merge=from_args(MergeConfig, args, MERGE),
+                       extract=from_args(ExtractConfig, args), progress=_progress(args))
     from .reconstruct import RECONSTRUCTORS
 
     options = {"weights": args.weights_gtr, "device": args.device, "dtype": args.dtype or "float32",
@@ -443,8 +453,10 @@ def _cmd_edit(args) -> int:
     reconstructor = RECONSTRUCTORS.create(config.reconstruct, **options)
     result = run_edit(asset, np.asarray(masks), editor, detector, reconstructor, config=config,
                       source=args.source or "", target=args.target or "", original_views=views, region=region)
+    from .document import write_result
+
     with stage:
-        written = write_scene(result.meshes, stage.dir / out.name)
+        written = write_result(asset, result.meshes, stage.dir / out.name)
     summary = {
         "output": str(out),
         "files": [str(out.parent / p.name) for p in written],
@@ -453,6 +465,7 @@ def _cmd_edit(args) -> int:
         "voxel_size_unit_frame": result.field_i.spec.voxel_size,
         "voxels": {"M_i": result.m_i.count, "M_e": result.m_e.count, "decoded": result.decoded_region.count},
         "faces": {k: int(len(m.faces)) for k, m in result.meshes.items()},
+        "patch": getattr(result.meshes, "stats", {}),
         "seconds": {k: round(v, 3) for k, v in (result.timings | {"render": render_seconds}).items()},
         "seconds_total": round(sum(result.timings.values()) + render_seconds, 3),
     }
@@ -532,7 +545,8 @@ def _cmd_bench(args) -> int:
                           inputs=list(iter_files(meshes)) if meshes else [])
     with stage:
         paths = bench_command(stage.dir, meshes_dir=meshes, resolutions=args.resolution, merges=args.merge,
-                              regions=args.regions, clip_weights=args.clip_weights, quick=args.quick)
+                              regions=args.regions, clip_weights=args.clip_weights, quick=args.quick,
+                              reconstructions=args.reconstruct, shapes=args.shapes)
     print(f"bench written: {out / paths['markdown'].name} and {out / paths['html'].name}")
     return 0
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+from .extract.config import ExtractConfig
 from .merge.config import MergeConfig
 
 DEFAULT_RESOLUTION = 128
@@ -19,13 +20,19 @@ class EditConfig:
     """A: voxels per side of the editing grid, 64 (fast), 128 or 256 (finest)."""
     merge: MergeConfig = field(default_factory=MergeConfig)
     """Alg. 1's mode, dilation d and θ."""
-    reconstruct: Literal["carve", "gtr"] = "carve"
+    reconstruct: Literal["carve", "fit", "gtr"] = "carve"
     """How the edited object is reconstructed from the edited views: carve (model-free silhouette carving,
+    offline), fit (carving made as round as the silhouettes allow: the largest balls inside the hull;
     offline) or gtr (the paper's feed-forward GTR; torch and its weights, --weights-gtr)."""
+    lift: Literal["visibility", "colour"] = "visibility"
+    """How the 2D regions become 3D masks: visibility (each voxel by the views that see it) or colour (the
+    paper's Sec. 3.3: the regions painted in a preset colour, reconstructed, and read back by colour)."""
     merge_space: Literal["fields", "features"] = "fields"
     """fields: merge the decoded fields (your original stays exact); features: Alg. 1 on GTR's feature
     grids of the original and the edited views, decoded after the merge (the paper's setting; needs
     --reconstruct gtr)."""
+    extract: ExtractConfig = field(default_factory=ExtractConfig)
+    """How the patch is made and joined: its colours, the seam, its triangle count."""
     keep_original: bool = True
     """Keep your own triangles, exactly, wherever the merged field equals the original (else the whole
     object is decoded from the grid)."""

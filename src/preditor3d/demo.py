@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from .asset import Part, asset_from_parts, load_asset, write_scene
+from .asset import Part, asset_from_parts, load_asset
+from .document import write_result
 from .edit2d import ProvidedEditor
 from .pipeline import DEFAULT_RESOLUTION, EditConfig, run_edit
 from .render import render
@@ -55,7 +56,7 @@ def run_demo(out: Path, resolution: int | None = None, mesh: str = DEMO_MESH, ki
                       source=case.info.source_prompt, target=case.info.target_prompt,
                       original_views=original_views)
     glb = out / "edited.glb"
-    write_scene(result.meshes, glb)
+    write_result(asset, result.meshes, glb)
     after = render(asset_from_parts([Part(k, m) for k, m in result.meshes.items()], frame=asset.frame),
                    original_views.rig)
     pictures = {

@@ -20,6 +20,7 @@ from .edit2d import Editor
 from .extract import assemble
 from .fields.cache import cached_field
 from .lift import lift
+from .lift.colour import lift_colour
 from .config import DEFAULT_RESOLUTION, EditConfig  # noqa: F401 - re-exported
 from .merge import merge
 from .merge.features import merge_features
@@ -104,7 +105,10 @@ def run_edit(asset: Asset, user_masks: np.ndarray, editor: Editor, detector: Reg
             field_e = reconstructor.reconstruct(views_e, views_i, field_i, masks)
         # 6. Lift the 2D regions to 3D masks M_i (on Field_i) and M_e (on Field_e)
         with clock("lift"):
-            m_i, m_e = lift(field_i, field_e, regions, views_i.rig, depth=views_i.depth)
+            if config.lift == "colour":  # the paper's: regions painted, reconstructed, read back by colour
+                m_i, m_e = lift_colour(field_i, field_e, regions, views_i, views_e, reconstructor, masks)
+            else:
+                m_i, m_e = lift(field_i, field_e, regions, views_i.rig, depth=views_i.depth)
             if region is not None:
                 m_i, m_e = region.clip_masks(m_i, m_e)
         # 7. Merge (Alg. 1): of the decoded fields, or of GTR's feature grids (V_i from the original views)
@@ -120,6 +124,6 @@ def run_edit(asset: Asset, user_masks: np.ndarray, editor: Editor, detector: Reg
         with clock("extract"):
             keep = config.keep_original and config.merge.mode != "none"
             meshes, decoded = assemble(asset, merged, field_i, keep_original=keep,
-                                       where=written.data)
+                                       where=written.data, config=config.extract)
     return EditResult(meshes, views_i, views_e, regions, field_i, field_e, m_i, m_e, merged, decoded,
                       clock.timings)

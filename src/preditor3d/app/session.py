@@ -25,6 +25,7 @@ import numpy as np
 from PIL import Image
 
 from ..asset import Asset, load_asset, write_scene
+from ..document import write_result
 from ..demo import strip
 from ..meshfiles import companions
 from ..types import Views
@@ -374,7 +375,7 @@ class Session:
             out = folder / "out" / OUT_NAME
             inputs = [step.mesh, *iter_files(step.mesh.parent)]
             with staged_file(out, inputs=inputs, option="the output") as stage:
-                write_scene(result.meshes, stage.dir / out.name)
+                write_result(asset, result.meshes, stage.dir / out.name)
             edit_seconds = time.perf_counter() - t
             pictures = self._pictures(folder, result)
             new = self._make_step(index, folder, out, f"{index}: edit ({options.merge}, {options.resolution}³)",

@@ -30,7 +30,7 @@ from typing import Any
 
 RECIPE_FORMAT = 1
 ID_LENGTH = 16  # hex digits of the sha256 (64 bits: collisions are negligible for any library)
-MESH_SUFFIXES_OUT = (".glb", ".obj", ".ply")
+MESH_SUFFIXES_OUT = (".glb", ".gltf", ".obj", ".ply")  # as edit --out
 #: Keys of a recipe line.
 KEYS = ("mesh", "masks", "region_mesh", "faces", "edited_views", "source", "target", "out", "options")
 #: Keys a recipe may carry that do not change the job (the app's bookkeeping, comments).
@@ -268,7 +268,7 @@ def _check_out(value: Any) -> str:
     if p.is_absolute() or ".." in p.parts or not p.parts:
         raise RecipeError(f"'out' must be a file name inside --out (no absolute path, no '..'), got {value!r}")
     if p.suffix.lower() not in MESH_SUFFIXES_OUT:
-        raise RecipeError(f"'out' must end in .glb, .obj or .ply, got {value!r}")
+        raise RecipeError(f"'out' must end in .glb, .gltf, .obj or .ply, got {value!r}")
     if p.parts[0] in RESERVED or p.parts[0].startswith("."):
         raise RecipeError(f"'out' {value!r} is a name the runner keeps for itself ({', '.join(RESERVED)}, "
                           "hidden names)")

@@ -42,7 +42,8 @@ def edit_selection(mesh: Path, faces: Path, out: Path, edited_views: Path | None
                    mask_dilation: int = 2, device: str = "cpu", force: bool = False) -> Path:
     """Edit ``mesh`` inside the region of the face selection ``faces`` and write ``out``."""
     from .. import limits
-    from ..asset import load_asset, write_scene
+    from ..asset import load_asset
+    from ..document import write_result
     from ..config import EditConfig
     from ..edit2d import EDITORS, ProvidedEditor
     from ..pipeline import render_views
@@ -65,7 +66,7 @@ def edit_selection(mesh: Path, faces: Path, out: Path, edited_views: Path | None
     meshes, _ = edit_in_region(asset, region, editor, EditConfig(resolution=resolution, progress=False),
                                views=views, dilation=mask_dilation, source=source or "", target=target or "")
     with stage:
-        write_scene(meshes, stage.dir / out.name)
+        write_result(asset, meshes, stage.dir / out.name)
     return out
 
 

@@ -15,7 +15,7 @@ from ..merge import MODES
 from .clip import METRICS
 
 if TYPE_CHECKING:
-    from .runner import CaseScore
+    from .runner import CaseScore, ReconScore
 
 #: Labels of the geometry entries of ``score_pair`` (lower is better for Chamfer, higher for F-score).
 GEOMETRY_LABELS = {
@@ -154,8 +154,10 @@ def runtime_table(scores: list[CaseScore]) -> str:
 
 
 def write_report(scores: list[CaseScore], out: Path, title: str = "preditor3d bench",
-                 notes: list[str] | None = None) -> dict[str, Path]:
-    """Markdown, JSON, PNG plots and an HTML page into ``out``; returns their paths."""
+                 notes: list[str] | None = None, reconstruction: list[ReconScore] | None = None,
+                 figure_rows: list[tuple[str, dict[str, np.ndarray]]] | None = None) -> dict[str, Path]:
+    """Markdown, JSON, PNG plots and an HTML page into ``out``; returns their paths. ``reconstruction``
+    adds the reconstruction and lifting tables; ``figure_rows`` the novel-view figure."""
     out.mkdir(parents=True, exist_ok=True)
     conv = ("Chamfer: mean of the two directed mean exact point-to-surface distances, 20,480 area-uniform "
             "samples per mesh, unit frame of the input (largest extent 1); 'outside' drops samples within "
@@ -164,11 +166,21 @@ def write_report(scores: list[CaseScore], out: Path, title: str = "preditor3d be
     md = (f"# {title}\n\n{conv}\n\n" + "".join(f"- {n}\n" for n in notes or []) +
           f"\n## Ablation (merge)\n\n{ablation_table(scores)}\n\n## Runtime (s)\n\n{runtime_table(scores)}\n"
           f"\n## CLIP direction metrics (×100)\n\n{clip_table(scores)}\n")
+    if reconstruction is not None:
+        md += (f"\n## Reconstruction (edited region, oracle regions, merge average)\n\n{RECON_CONVENTION}\n\n"
+               f"{reconstruction_table(reconstruction)}\n\n## Lifting (3D-mask IoU)\n\n{LIFT_CONVENTION}\n\n"
+               f"{lifting_table(reconstruction)}\n")
     paths = {"markdown": out / "bench.md", "json": out / "bench.json", "html": out / "index.html"}
     paths["markdown"].write_text(md)
     paths["json"].write_text(json.dumps([asdict(s) | {"seconds_merge_stage": s.seconds_merge_stage}
                                          for s in scores], indent=1))
+    if reconstruction is not None:
+        paths["json_reconstruction"] = out / "bench_reconstruction.json"
+        paths["json_reconstruction"].write_text(json.dumps([asdict(s) for s in reconstruction], indent=1))
     plots = _plots(scores, out)
+    figure = novel_view_figure(figure_rows or [], out)
+    if figure is not None:
+        plots["novel_views"] = figure
     paths.update(plots)
     imgs = "".join(f"<img src='{p.name}' alt='{html.escape(k)}' style='max-width:100%'>" for k, p in plots.items())
     paths["html"].write_text(f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}"
@@ -205,3 +217,94 @@ def _plots(scores: list[CaseScore], out: Path) -> dict[str, Path]:
     fig.savefig(paths["plot_ablation"], dpi=100)
     plt.close(fig)
     return paths
+
+
+# ------------------------------------------------------------------ reconstruction and lifting
+RECON_CONVENTION = ("Each add / replace case (and curved shapes added to bundled meshes) runs through the pipeline "
+                    "with the true 2D regions and each reconstruction backend. CD inside: as above, against the "
+                    "ground-truth edited mesh (outer surface: its samples within half a voxel of its field's "
+                    "zero level, buried faces left out). IoU: pixels whose visible surface lies in the "
+                    "region (dilated by 5 voxels), output vs ground truth, mean over novel views between the "
+                    "editing views (azimuth 45/135/225/315°, elevation 15°) and from above (elevation 60°, "
+                    "60°, 85°). Seconds: the reconstruction stage alone.")
+LIFT_CONVENTION = ("M_i ∪ M_e against the true region voxelised with a 1-voxel margin: visibility lifting (the "
+                   "pipeline's) and colour-coded lifting (regions painted in a preset colour, reconstructed "
+                   "with the first backend, read back by a colour threshold; the paper's Sec. 3.3).")
+
+
+def reconstruction_table(scores: list[ReconScore]) -> str:
+    """Markdown: per case and backend, the in-region Chamfer to the ground truth (all of its surface, and
+    its outer surface only), the region's IoU on novel views between the editing views and from above,
+    and the reconstruction's seconds; then the means per backend and each backend's ratio to carve."""
+    if not scores:
+        return "No add or replace cases: nothing to reconstruct."
+    lines = ["| case | reconstruct | CD to GT inside ×10³ | CD to GT outer surface ×10³ | IoU between views | "
+             "IoU from above | seconds |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for s in scores:
+        lines.append(f"| {s.case} | {s.reconstruct} | {s.chamfer_inside_gt_e3:.2f} | {s.chamfer_inside_outer_e3:.2f} | "
+                     f"{s.iou_between:.3f} | {s.iou_above:.3f} | {s.seconds_reconstruct:.2f} |")
+    backends = list(dict.fromkeys(s.reconstruct for s in scores))
+    base = {s.case: s for s in scores if s.reconstruct == backends[0]}
+    lines += ["", f"| reconstruct | mean CD inside ×10³ | mean CD ratio to {backends[0]} | mean IoU between | "
+                  "mean IoU above | cases with both IoUs above it | mean seconds |",
+              "| --- | --- | --- | --- | --- | --- | --- |"]
+    for b in backends:
+        group = [s for s in scores if s.reconstruct == b]
+        ratio = [s.chamfer_inside_gt_e3 / base[s.case].chamfer_inside_gt_e3 for s in group
+                 if s.case in base and base[s.case].chamfer_inside_gt_e3 > 0]
+        better = sum(1 for s in group if s.case in base and s.iou_between > base[s.case].iou_between
+                     and s.iou_above > base[s.case].iou_above)
+        wins = "—" if b == backends[0] else f"{better}/{len(group)}"
+        lines.append(f"| {b} | {np.mean([g.chamfer_inside_gt_e3 for g in group]):.2f} | "
+                     f"{np.mean(ratio) if ratio else float('nan'):.2f} | {np.mean([g.iou_between for g in group]):.3f} | "
+                     f"{np.mean([g.iou_above for g in group]):.3f} | {wins} | "
+                     f"{np.mean([g.seconds_reconstruct for g in group]):.2f} |")
+    return "\n".join(lines)
+
+
+def lifting_table(scores: list[ReconScore]) -> str:
+    """Markdown: per case, the 3D-mask IoU (M_i ∪ M_e against the true region) of visibility lifting and of
+    colour-coded lifting."""
+    rows = [s for s in scores if s.mask_iou_colour is not None]
+    if not rows:
+        return "No lifting comparison was run."
+    lines = ["| case | reconstruct | visibility IoU | colour IoU | colour lifting seconds |",
+             "| --- | --- | --- | --- | --- |"]
+    for s in rows:
+        lines.append(f"| {s.case} | {s.reconstruct} | {s.mask_iou_visibility:.3f} | {s.mask_iou_colour:.3f} | "
+                     f"{s.seconds_lift_colour:.2f} |")
+    lines.append(f"| mean | | {np.mean([s.mask_iou_visibility for s in rows]):.3f} | "
+                 f"{np.mean([s.mask_iou_colour for s in rows]):.3f} | |")
+    return "\n".join(lines)
+
+
+def novel_view_figure(rows: list[tuple[str, dict[str, np.ndarray]]], out: Path,
+                      titles: tuple[str, ...] = ("45°", "135°", "from above")) -> Path | None:
+    """A grid of renders: one row per (label, {"rgb": (V,H,W,3)}) and one column per view; None without
+    matplotlib or rows."""
+    if not rows:
+        return None
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    nv = rows[0][1]["rgb"].shape[0]
+    fig, axes = plt.subplots(len(rows), nv, figsize=(2.2 * nv, 2.2 * len(rows)), squeeze=False)
+    for i, (label, images) in enumerate(rows):
+        for j in range(nv):
+            ax = axes[i, j]
+            ax.imshow(np.clip(images["rgb"][j], 0, 1))
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if i == 0 and j < len(titles):
+                ax.set_title(titles[j], fontsize=9)
+            if j == 0:
+                ax.set_ylabel(label, fontsize=7)
+    fig.tight_layout()
+    path = out / "novel_views.png"
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path

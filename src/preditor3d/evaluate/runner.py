@@ -242,7 +242,7 @@ def references(case, seed: int = 0) -> dict[str, Any]:
 
 def score_case(case, merge: str = "average", resolution: int = 128, dilation: int = 2, theta: float = 0.5,
                regions: str = "change", detector=None, seed: int = 0, output: Path | None = None,
-               refs: dict[str, Any] | None = None) -> CaseScore:
+               refs: dict[str, Any] | None = None, reconstructor=None) -> CaseScore:
     """Run the pipeline on one ground-truth case with the case's (disturbed) edited views; score it.
     ``output`` (a .glb path) keeps the edited mesh; ``refs`` are the case's :func:`references`."""
     from ..asset import write_scene
@@ -254,7 +254,7 @@ def score_case(case, merge: str = "average", resolution: int = 128, dilation: in
     views_e = case.edited_views()
     views_i = render(original, views_e.rig)
     config = EditConfig(resolution=resolution, merge=MergeConfig(merge, dilation, theta), progress=False)
-    result = run_edit(original, case.user_masks(), ProvidedEditor(views_e), detector, config=config,
+    result = run_edit(original, case.user_masks(), ProvidedEditor(views_e), detector, reconstructor, config=config,
                       source=case.info.source_prompt, target=case.info.target_prompt, original_views=views_i)
     if output is not None:
         write_scene(result.meshes, output)
@@ -305,10 +305,173 @@ def run_bench(cases: Iterable, resolutions: Iterable[int] = (128,), merges: Iter
     return out
 
 
+# ------------------------------------------------------------------ reconstruction and lifting scores
+#: Novel views (azimuth, elevation in degrees) for the reconstruction scores: between the four editing
+#: views, and from above.
+BETWEEN_VIEWS: tuple[tuple[float, float], ...] = ((45, 15), (135, 15), (225, 15), (315, 15))
+ABOVE_VIEWS: tuple[tuple[float, float], ...] = ((45, 60), (225, 60), (0, 85))
+#: The views of the bench's figure (45°, 135°, from above).
+FIGURE_VIEWS: tuple[tuple[float, float], ...] = ((45, 15), (135, 15), (45, 70))
+#: Reconstruction backends ``bench`` compares.
+RECONSTRUCTIONS = ("carve", "fit")
+
+
+def view_rig(views: Iterable[tuple[float, float]], radius: float, size: int = 256) -> "Rig":
+    """Cameras at the given (azimuth, elevation) pairs, framed to a sphere of ``radius`` like the rig."""
+    from ..cameras import DEFAULT_FOV, Camera, Rig, fit_distance
+
+    d = fit_distance(radius, DEFAULT_FOV)
+    return Rig("novel", tuple(Camera.orbit(a, e, DEFAULT_FOV, d, size, size) for a, e in views))
+
+
+def region_view_iou(out_views: Views, truth_views: Views, region: Region) -> np.ndarray:
+    """Per view, the IoU of the pixels whose visible surface lies in ``region`` in the output's render and
+    in the ground truth's (1 where neither shows the region)."""
+    a, b = region_pixels(out_views, region), region_pixels(truth_views, region)
+    inter, union = (a & b).sum(axis=(1, 2)), (a | b).sum(axis=(1, 2))
+    return np.where(union > 0, inter / np.maximum(union, 1), 1.0)
+
+
+def outer_samples(refs: dict[str, Any], spec) -> np.ndarray:
+    """The ground truth's surface samples that lie on its outer surface (within half a voxel of its field's
+    zero level): faces buried inside the mesh, which no field reproduces, are left out."""
+    from ..fields.cache import cached_field
+    from ..fields.grid import trilinear
+
+    key = ("outer", spec.resolution)
+    if key not in refs:
+        gt = cached_field(refs["truth"], spec)
+        pts = refs["s_t"][0]
+        refs[key] = pts[np.abs(trilinear(gt.sdf, spec, pts)) < 0.5 * spec.voxel_size]
+    return refs[key]
+
+
+@dataclass
+class ReconScore:
+    """One case run with one reconstruction backend: the in-region Chamfer to the ground truth (×10³,
+    as :class:`CaseScore`'s, and against the truth's outer surface only), the region's IoU on novel
+    views (between the editing views, and from above), the reconstruction's seconds and, if asked, the
+    3D-mask IoU of visibility and colour-coded lifting."""
+
+    case: str
+    kind: str
+    reconstruct: str
+    regions: str
+    resolution: int
+    merge: str
+    chamfer_inside_gt_e3: float
+    chamfer_inside_outer_e3: float
+    iou_between: float
+    iou_above: float
+    seconds_reconstruct: float
+    mask_iou_visibility: float | None = None
+    mask_iou_colour: float | None = None
+    seconds_lift_colour: float | None = None
+
+
+def score_reconstruction(case, reconstruct: str = "carve", resolution: int = 128, regions: str = "given",
+                         detector=None, refs: dict[str, Any] | None = None, lifting: bool = False,
+                         figure: bool = False, merge: str = "average", seed: int = 0
+                         ) -> tuple[ReconScore, dict[str, np.ndarray]]:
+    """Run the pipeline on a case with reconstruction backend ``reconstruct``; score its edited region.
+    ``lifting`` also lifts the regions by colour coding (:func:`preditor3d.lift.colour.lift_colour`, with
+    the same reconstructor). Returns the score and, with ``figure``, renders (rgb, alpha) of the output
+    from :data:`FIGURE_VIEWS`."""
+    from ..gtedit import region_mask
+    from ..reconstruct import RECONSTRUCTORS
+    from ..reconstruct.fit import FitReconstructor
+
+    detector = detector or make_detector(case, regions)
+    refs = refs or references(case, seed)
+    original = refs["original"]
+    views_e = case.edited_views()
+    views_i = render(original, views_e.rig)
+    reconstructor = FitReconstructor() if reconstruct == "fit" and "fit" not in RECONSTRUCTORS.names \
+        else RECONSTRUCTORS.create(reconstruct)
+    config = EditConfig(resolution=resolution, merge=MergeConfig(merge), progress=False)
+    masks = case.user_masks()
+    result = run_edit(original, masks, ProvidedEditor(views_e), detector, reconstructor, config=config,
+                      source=case.info.source_prompt, target=case.info.target_prompt, original_views=views_i)
+    output = asset_from_parts([Part(k, m) for k, m in result.meshes.items()], frame=original.frame)
+    spec = result.field_i.spec
+    region = region_mask(case, spec, margin_voxels=3 + 2)
+    ref_o, s_o = SurfaceRef.of(output), surface_samples(output, seed=seed + 2)
+    inside_gt = restricted_chamfer((ref_o, s_o[0]), (refs["ref_t"], refs["s_t"][0]), region, inside=True)
+    inside_outer = restricted_chamfer((ref_o, s_o[0]), (refs["ref_t"], outer_samples(refs, spec)), region,
+                                      inside=True)
+    radius = max(original.radius, refs["truth"].radius)
+    ious = {}
+    for name, views in (("between", BETWEEN_VIEWS), ("above", ABOVE_VIEWS)):
+        rig = view_rig(views, radius)
+        key = ("novel", name)
+        if key not in refs:
+            refs[key] = render(refs["truth"], rig)
+        ious[name] = float(region_view_iou(render(output, rig), refs[key], region).mean())
+    score = ReconScore(case=case.dir.name, kind=case.info.kind, reconstruct=reconstruct, regions=regions,
+                       resolution=resolution, merge=merge, chamfer_inside_gt_e3=inside_gt * 1e3,
+                       chamfer_inside_outer_e3=inside_outer * 1e3, iou_between=ious["between"],
+                       iou_above=ious["above"], seconds_reconstruct=round(result.timings["reconstruct"], 3))
+    if lifting:
+        from ..lift.colour import lift_colour
+
+        true_region = region_mask(case, spec, margin_voxels=1).data
+        t = time.perf_counter()
+        m_i, m_e = lift_colour(result.field_i, result.field_e, result.regions, views_i, views_e, reconstructor,
+                               masks)
+        score.seconds_lift_colour = round(time.perf_counter() - t, 3)
+        score.mask_iou_visibility = _iou(result.m_i.data | result.m_e.data, true_region)
+        score.mask_iou_colour = _iou(m_i.data | m_e.data, true_region)
+    images: dict[str, np.ndarray] = {}
+    if figure:
+        fig_rig = view_rig(FIGURE_VIEWS, radius)
+        v = render(output, fig_rig)
+        images = {"rgb": v.rgb, "alpha": v.alpha}
+        if ("figure", "truth") not in refs:
+            t = render(refs["truth"], fig_rig)
+            refs[("figure", "truth")] = {"rgb": t.rgb, "alpha": t.alpha}
+        images["truth_rgb"] = refs[("figure", "truth")]["rgb"]
+    return score, images
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    union = (a | b).sum()
+    return float((a & b).sum() / union) if union else 1.0
+
+
+def run_reconstruction_bench(cases: Iterable, reconstructions: Iterable[str] = RECONSTRUCTIONS,
+                             resolution: int = 128, regions: str = "given", lifting: bool = True,
+                             figure_cases: int = 3, progress: bool = False, merge: str = "average"
+                             ) -> tuple[list[ReconScore], list[tuple[str, dict[str, np.ndarray]]]]:
+    """Score every add / replace case (others are skipped: nothing new to reconstruct) with every
+    reconstruction backend; colour-coded lifting on the first backend. Returns the scores and, for the
+    first ``figure_cases`` cases, the figure's renders as (label, images) rows: truth, then each backend."""
+    from tqdm.auto import tqdm
+
+    cases = [c for c in cases if c.info.kind in ("add", "replace")]
+    reconstructions = list(reconstructions)
+    scores: list[ReconScore] = []
+    rows: list[tuple[str, dict[str, np.ndarray]]] = []
+    for n, case in enumerate(tqdm(cases, disable=not progress, desc="reconstruct", unit="case")):
+        refs = {"dir": case.dir, **references(case)}
+        detector = make_detector(case, regions)
+        for j, r in enumerate(reconstructions):
+            score, images = score_reconstruction(case, r, resolution, regions, detector, refs,
+                                                 lifting=lifting and j == 0, figure=n < figure_cases,
+                                                 merge=merge)
+            scores.append(score)
+            if images:
+                if j == 0:
+                    rows.append((f"{case.dir.name}: truth", {"rgb": images["truth_rgb"]}))
+                rows.append((f"{case.dir.name}: {r}", images))
+    return scores, rows
+
+
 #: What ``bench`` writes into its folder (besides ``cases/`` and ``outputs/``).
-BENCH_FILES = ("bench.md", "bench.json", "index.html", "ablation.png")
+BENCH_FILES = ("bench.md", "bench.json", "bench_reconstruction.json", "index.html", "ablation.png", "novel_views.png")
 #: Bundled meshes of ``--quick``.
 QUICK_MESHES = 2
+#: Bundled meshes that get the curved-shape add cases (:mod:`preditor3d.gtedit.shapes`) in a full bench.
+SHAPE_MESHES = ("truck", "cow", "duck")
 
 
 def usable_meshes(folder: Path) -> tuple[list[Path], list[str]]:
@@ -330,11 +493,14 @@ def usable_meshes(folder: Path) -> tuple[list[Path], list[str]]:
 
 def bench_command(out: Path, meshes_dir: str | Path | None = None, resolutions: Iterable[int] = (128,),
                   merges: Iterable[str] = MODES, regions: Iterable[str] = ("change", "given"),
-                  clip_weights: str | None = None, quick: bool = False) -> dict[str, Path]:
+                  clip_weights: str | None = None, quick: bool = False,
+                  reconstructions: Iterable[str] = RECONSTRUCTIONS, shapes: bool | None = None) -> dict[str, Path]:
     """``preditor3d bench``: make the cases, run and score them, add CLIP metrics where weights exist,
-    write the report. Every option is checked before the first case is made; a user mesh that cannot be
-    used, and a region backend whose weights are missing, are skipped with a note in the report.
-    ``quick``: the first bundled meshes and every one of the user's, a third of the case kinds."""
+    compare the reconstruction backends and the two liftings on the add / replace cases (and, with
+    ``shapes``, on curved shapes added to bundled meshes; default: unless ``quick``), write the report.
+    Every option is checked before the first case is made; a user mesh that cannot be used, and a region
+    backend whose weights are missing, are skipped with a note in the report. ``quick``: the first bundled
+    meshes and every one of the user's, a third of the case kinds, one reconstruction case."""
     from ..gtedit import DEFAULT_MESHES, load_case, make_cases
     from ..segment import DETECTORS
     from ..weights import MissingWeightsError
@@ -350,6 +516,13 @@ def bench_command(out: Path, meshes_dir: str | Path | None = None, resolutions: 
     for a in resolutions:
         if not isinstance(a, int) or a < 16:
             raise ValueError(f"resolution must be a whole number ≥ 16, got {a!r}")
+    from ..reconstruct import RECONSTRUCTORS
+
+    reconstructions = list(reconstructions)
+    for r in reconstructions:
+        if r not in RECONSTRUCTORS.names and r != "fit":
+            raise ValueError(f"reconstruction must be one of {', '.join(dict.fromkeys(RECONSTRUCTORS.names + ('fit',)))}"
+                             f", got {r!r}")
     notes: list[str] = []
     bundled: list = list(DEFAULT_MESHES[:QUICK_MESHES] if quick else DEFAULT_MESHES)
     user: list[Path] = []
@@ -402,4 +575,15 @@ def bench_command(out: Path, meshes_dir: str | Path | None = None, resolutions: 
                 scored = score_pair(case.original_path, glb, case.info.source_prompt, case.info.target_prompt,
                                     clip, config=EvalConfig())
                 s.clip = scored.get("clip")
-    return write_report(scores, out, notes=notes)
+    recon, rows = [], []
+    if reconstructions:
+        recon_cases = [c for c in cases if c.info.kind in ("add", "replace")]
+        if shapes if shapes is not None else not quick:
+            from ..gtedit.shapes import make_shape_cases
+
+            # curved shapes first: the figure shows the first cases, and they show the hull best
+            recon_cases = [load_case(i.dir) for i in make_shape_cases(out / "cases", meshes=SHAPE_MESHES)] + recon_cases
+        recon, rows = run_reconstruction_bench(recon_cases[:1] if quick else recon_cases, reconstructions,
+                                               resolution=max(resolutions), regions="given",
+                                               figure_cases=1 if quick else 3)
+    return write_report(scores, out, notes=notes, reconstruction=recon, figure_rows=rows)

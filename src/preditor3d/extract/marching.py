@@ -20,7 +20,18 @@ def marching_cubes(field: Field, region: np.ndarray | None = None) -> trimesh.Tr
     if box is None:
         return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), process=False)
     sdf = field.sdf_in(box)
-    mask = ndimage.binary_dilation(np.abs(sdf) < field.trunc, iterations=1)
+    # the band, and every sign change (where a merge put +trunc next to -trunc there is a surface too,
+    # outside any band: without it the patch would have holes there)
+    inside = sdf < 0
+    jump = np.zeros_like(inside)
+    for axis in range(3):
+        a = [slice(None)] * 3
+        b = [slice(None)] * 3
+        a[axis], b[axis] = slice(1, None), slice(None, -1)
+        d = inside[tuple(a)] != inside[tuple(b)]
+        jump[tuple(a)] |= d
+        jump[tuple(b)] |= d
+    mask = ndimage.binary_dilation((np.abs(sdf) < field.trunc) | jump, iterations=1)
     if region is not None:
         mask &= ndimage.binary_dilation(region[box], iterations=1)
     if not mask.any() or sdf[mask].min() >= 0 or sdf[mask].max() <= 0:

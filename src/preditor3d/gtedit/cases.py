@@ -196,6 +196,9 @@ def _a(word: str) -> str:
 
 def _prompts(kind: str, subject: str, group: str | None, d: dict[str, Any]) -> tuple[str, str]:
     """(target prompt, instruction) for an edit."""
+    if kind == "add" and d.get("curved"):  # a curved shape of :mod:`.shapes`
+        thing = _a(f"{d['colour']} {d['shape']}")
+        return f"{subject} with {thing} on top", f"add {thing} on top"
     if kind == "add":
         thing = _a(f"{d['colour']} cone hat" if d["shape"] == "cone" else f"{d['colour']} ball")
         if d["shape"] == "cone":
@@ -226,7 +229,7 @@ def _json_ready(x: Any) -> Any:
 
 
 def make_case(mesh: str | Path, kind: EditKind, out_dir: str | Path, part: str | None = None, seed: int = 0,
-              size: int = 256, subject: str | None = None) -> CaseInfo:
+              size: int = 256, subject: str | None = None, shape: str | None = None) -> CaseInfo:
     """Make one ground-truth edit of ``mesh`` and write its case folder ``out_dir``.
 
     ``mesh``: a mesh file, or a bundled mesh's short name. ``kind``: replace, remove, recolour or add.
@@ -234,11 +237,15 @@ def make_case(mesh: str | Path, kind: EditKind, out_dir: str | Path, part: str |
     default (:func:`~preditor3d.gtedit.parts.default_part`); must be None for ``add``. ``seed`` fixes
     every random choice (colour, shape, placement, masks, disturbance). ``size``: view size in pixels.
     ``subject``: the source prompt (default: from :data:`SUBJECTS` or the file name).
+    ``shape`` (``add`` only): add that curved shape of :data:`.shapes.CURVED` on top instead of the
+    standard cone hat or ball (:func:`.shapes.add_shape`).
     """
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
     if not isinstance(size, (int, np.integer)) or size < 32:
         raise ValueError(f"size must be an integer of at least 32 pixels, got {size!r}")
+    if shape is not None and kind != "add":
+        raise ValueError(f"shape is only used by an 'add' edit, got kind={kind!r}")
     if kind == "add" and part is not None:
         raise ValueError(f"part is not used by an 'add' edit (it adds a new object); got part={part!r}")
     path = bundled_mesh(str(mesh)) if str(mesh) in BUNDLED else Path(mesh)
@@ -270,6 +277,10 @@ def make_case(mesh: str | Path, kind: EditKind, out_dir: str | Path, part: str |
         edit = remove_part(original, group, idx)
     elif kind == "recolour":
         edit = recolour_part(original, group, idx, rng_edit, views_o.rgb, ref)
+    elif shape is not None:
+        from .shapes import add_shape
+
+        edit = add_shape(original, shape, rng_edit, views_o.rgb, views_o.silhouette)
     else:
         edit = add_object(original, rng_edit, views_o.rgb, views_o.silhouette)
     write_scene({p.name: p.mesh for p in edit.parts}, out / LAYOUT["edited"])

@@ -1,6 +1,7 @@
 """Stage 4b: reconstruction of the edited shape. Views(edit), Field_i, user masks → Field_e.
 
-Backends: ``carve`` (model-free silhouette carving with visibility, colour from the best view) and
+Backends: ``carve`` (model-free silhouette carving with visibility, colour from the best view), ``fit``
+(the carving made as round as its silhouettes allow, :mod:`.fit`) and
 ``gtr`` (the paper's feed-forward GTR model, :mod:`.gtr`; needs torch and its weights).
 """
 
@@ -13,6 +14,7 @@ import numpy as np
 from ..registry import Registry
 from ..types import Field, Views
 from .carve import CarveReconstructor
+from .fit import FitReconstructor
 
 
 class Reconstructor(Protocol):
@@ -23,6 +25,7 @@ class Reconstructor(Protocol):
 
 RECONSTRUCTORS: Registry[Reconstructor] = Registry("reconstruct")
 RECONSTRUCTORS.register("carve", CarveReconstructor)
+RECONSTRUCTORS.register("fit", FitReconstructor)
 
 
 def _gtr(**options) -> Reconstructor:
@@ -33,4 +36,4 @@ def _gtr(**options) -> Reconstructor:
 
 RECONSTRUCTORS.register("gtr", _gtr)
 
-__all__ = ["Reconstructor", "CarveReconstructor", "RECONSTRUCTORS"]
+__all__ = ["Reconstructor", "CarveReconstructor", "FitReconstructor", "RECONSTRUCTORS"]

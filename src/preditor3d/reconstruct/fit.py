@@ -1,0 +1,265 @@
+"""Model-free reconstruction that goes past the visual hull: ``fit``.
+
+Silhouette carving (:mod:`.carve`) returns the visual hull of the edited views: the largest shape whose
+silhouettes match. Four near-horizontal views make a sphere a rounded box (its horizontal slices are
+squares), a vertical cylinder a square prism. ``fit`` keeps carving's hull H as the outer bound and
+then takes the *smoothest* shape inside it whose silhouettes are still those of the edited views:
+
+1. **Largest balls.** Every new voxel x of H (solid in H, empty in the original) gets the radius ρ(x)
+   of the largest ball inside the new part of H that holds x (its *opening function*: one Euclidean
+   distance transform per radius level). The union of the balls of radius ≥ r is the morphological
+   opening by a ball of radius r: a sphere's hull opened by the sphere's radius is the sphere, a vertical
+   cylinder's square prism opened by its radius is the cylinder. Balls stay out of the original's
+   volume, so a thick body cannot lend its big balls to the hull's phantom next to it (the skirt that
+   every view sees hidden behind an added ball).
+2. **Silhouette radius.** Each pixel p that shows new content in an edited view (new silhouette, or a
+   changed colour) needs one new voxel on its ray in front of the original surface: the largest radius
+   it allows is r(p) = max ρ over those voxels. A voxel's threshold τ(x) is the smallest r(p) over the
+   views in which it can be what the pixel shows.
+3. **Keep** the new voxels with ρ(x) ≥ τ(x) (the voxel achieving r(p) always passes, so every
+   new-content pixel keeps a voxel): where the silhouettes allow a ball of radius R the shape is that
+   ball, and the radius drops only where a view's silhouette needs a corner or an edge. A new voxel
+   that no view can show (hidden behind the original in every view that would see it) has no evidence
+   and goes too. Voxels the original holds are never removed; nothing grows outside H.
+4. The signed distance is re-computed from the new occupancy near the changed voxels (distance
+   transforms, Gaussian-smoothed); colour comes from :func:`.color.paint_surface` (visibility against
+   the reconstructed field, view-angle weights, no spill).
+
+Why this and not an SDF optimised against silhouette losses with a curvature prior: four views give
+silhouettes only, and the usual minimal-surface prior under silhouette constraints degenerates (the
+least-area shape inside a sphere's hull that keeps its silhouettes is a thin diagonal sheet; Kolev and
+Cremers need a volume term against it), while a Willmore-type prior that does prefer the sphere is a
+stiff fourth-order flow. The largest-ball prior is what "as round as the silhouettes allow" means on a
+grid: exact for spheres, closer than the hull for upright cylinders, cones and tori, direct (a few
+distance transforms, no iterations to converge, numpy/scipy only; about 1 s at A = 128). It cannot create concavities no silhouette shows, nor
+anything hidden inside the original's silhouette in every view (carving's hull holds neither).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from scipy import ndimage
+
+from ..fields.grid import bounding_box
+from ..types import Field, GridSpec, PatchedField, Views
+from ..voxels import (
+    edited_box,
+    field_depth,
+    hull_candidates,
+    mark_edited,
+    project,
+    visibility,
+)
+from .carve import CarveReconstructor
+from .color import ColorConfig, paint_surface
+
+Box = tuple[slice, slice, slice]
+
+
+class _Hull(CarveReconstructor):
+    """Carving without its colour step (``fit`` paints the surface it keeps)."""
+
+    def _recolor(self, *args, **kwargs) -> None:
+        return None
+
+
+def _hull() -> CarveReconstructor:
+    """Carving that skips its colour step: by its own switch where it has one, else by :class:`_Hull`."""
+    if "paint" in getattr(CarveReconstructor, "__dataclass_fields__", {}):
+        return CarveReconstructor(paint=False)
+    return _Hull()
+
+
+@dataclass
+class FitReconstructor:
+    """``fit`` backend: carving's visual hull reduced to its silhouette-constrained largest-ball shape."""
+
+    max_radius_voxels: float = 24.0
+    """Largest ball radius (voxels) considered; bigger balls change nothing at the sizes of an edit."""
+    smooth: float = 0.75
+    """Gaussian sigma (voxels) on the distance transform of the new occupancy."""
+    prior: Literal["balls", "slices"] = "balls"
+    """``balls``: largest 3D balls; ``slices``: largest discs in each horizontal slice (measured: about as
+    good on upright cylinders and cones, far worse on spheres)."""
+    ball_tol: float = 0.0
+    """Voxels within this much (voxels) beyond a ball's radius still count as in it (digital staircase)."""
+    slack: float = 1.0
+    """A voxel goes when its ρ is below ``slack``·τ (< 1 keeps more of the hull near cuts and contacts)."""
+    keep_unseen: bool = False
+    """Keep new voxels that no view can show (True) or drop them as unsupported (False)."""
+    own_balls: bool = True
+    """Fit balls inside the new part alone (True) or inside the whole hull, original included (False)."""
+    tol_voxels: float = 2.0
+    """Depth tolerance (voxels) for "in front of the original surface"."""
+    carve: CarveReconstructor = field(default_factory=_hull)
+    """The hull it starts from (its colour is not used: the surface is painted afterwards)."""
+    color: ColorConfig = field(default_factory=ColorConfig)
+    """How the new surface is coloured."""
+
+    def reconstruct(self, edited: Views, original_views: Views, original: Field, user_masks: np.ndarray) -> Field:
+        hull = self.carve.reconstruct(edited, original_views, original, user_masks)
+        if hull is original:
+            return original
+        box = edited_box(hull, original)
+        if box is None:
+            return original
+        spec, h = original.spec, original.spec.voxel_size
+        rig = original_views.rig
+        depth_o = original_views.depth if original_views.depth is not None else field_depth(original, rig)
+        masks = np.asarray(user_masks, dtype=bool)
+        cand = touch_region(edited, original_views, original, masks, depth_o, self.tol_voxels * h)
+
+        occ_h = hull.sdf_in(box) < 0
+        occ_o = original.sdf_in(box) < 0
+        new = occ_h & ~occ_o
+        occ = occ_h.copy()
+        if new.any():
+            occ = self._largest_balls(hull, original, edited, original_views, depth_o, box, new)
+        flip = occ != occ_o
+        # Field_e = Field_i plus a box holding T, the re-distanced zone and one voxel for gradients.
+        out_box = _union_box(spec, [box] + ([_box_of(cand, spec)] if len(cand) else []), pad=1)
+        sdf = np.array(original.sdf_in(out_box), copy=True)
+        color = np.array(original.color_in(out_box), copy=True)
+        zone = None
+        if flip.any():
+            zone = self._redistance(sdf, out_box, original, occ, occ_o, box)
+        result = PatchedField(original, out_box, sdf, color)
+        vox = cand if zone is None else np.union1d(cand, zone)
+        paint_surface(result, original, edited, vox, self.color, changed=zone, original_views=original_views)
+        return mark_edited(result, original, out_box)
+
+    # ------------------------------------------------------------------------------ step 1–3
+    def _largest_balls(self, hull: Field, original: Field, edited: Views, original_views: Views,
+                       depth_o: np.ndarray, box: Box, new: np.ndarray) -> np.ndarray:
+        """The hull's occupancy over ``box`` with the removable voxels that no silhouette needs removed."""
+        spec, h = original.spec, original.spec.voxel_size
+        removable = new
+        nbox = bounding_box(removable)
+        ext = max(sl.stop - sl.start for sl in nbox)
+        r_cap = float(min(self.max_radius_voxels, max(2.0, 0.5 * ext)))
+        # Balls inside the new part need only its box; balls of the whole hull may come from 2·r_cap away.
+        pad = 2 if self.own_balls else int(np.ceil(2 * r_cap)) + 2
+        lo = [sl.start + n.start for sl, n in zip(box, nbox)]
+        hi = [sl.start + n.stop for sl, n in zip(box, nbox)]
+        wbox = tuple(slice(max(a - pad, 0), min(b + pad, spec.resolution)) for a, b in zip(lo, hi))
+        occ_w = hull.sdf_in(wbox) < 0
+        inner = tuple(slice(max(b.start, w.start), min(b.stop, w.stop)) for b, w in zip(box, wbox))
+        in_box = tuple(slice(i.start - b.start, i.stop - b.start) for i, b in zip(inner, box))
+        in_w = tuple(slice(i.start - w.start, i.stop - w.start) for i, w in zip(inner, wbox))
+        rem_w = np.zeros(occ_w.shape, bool)
+        rem_w[in_w] = removable[in_box]  # removable voxels lie in ``box`` and in ``nbox`` ⊂ ``wbox``
+        fixed_depth = depth_o
+        # Balls inside the removable part only: a thick original body must not lend its big balls to the
+        # hull's phantom next to it (the skirt that every view sees hidden behind the new part).
+        rho = opening_radius(occ_w & rem_w if self.own_balls else occ_w, r_cap, slices=self.prior == "slices",
+                             tol=self.ball_tol)
+        occ_w &= self._keep(rho, occ_w, rem_w, wbox, edited, original_views, fixed_depth, spec, h)
+        out = hull.sdf_in(box) < 0
+        out[in_box] = occ_w[in_w]
+        return out
+
+    def _keep(self, rho: np.ndarray, occ_w: np.ndarray, removable: np.ndarray, wbox: Box, edited: Views,
+              original_views: Views, depth_fixed: np.ndarray, spec: GridSpec, h: float) -> np.ndarray:
+        """Bool over ``wbox``: False on the removable voxels whose ρ is below their threshold τ."""
+        rig = edited.rig
+        n, (ht, wd) = len(rig), rig.size
+        cand = np.flatnonzero(removable & occ_w)
+        keep = np.ones(occ_w.shape, bool)
+        if len(cand) == 0:
+            return keep
+        idx = np.stack(np.unravel_index(cand, occ_w.shape), axis=1) + np.array([sl.start for sl in wbox])
+        proj = project(spec.centers(idx), rig)
+        d_fixed = proj.lookup(depth_fixed, fill=np.inf)
+        sil_e, sil_o = edited.silhouette, original_views.silhouette
+        changed_px = np.abs(edited.rgb - original_views.rgb).max(axis=-1) > self.carve.color_threshold
+        new_px = sil_e & (~sil_o | changed_px)
+        # A removable voxel can be what a new-content pixel shows when no fixed surface lies in front of it.
+        can_show = proj.inside & proj.lookup(new_px, fill=False) & (proj.depth < d_fixed + self.tol_voxels * h)
+        rho_c = rho.ravel()[cand].astype(np.float32)
+        pix = proj.pixel(ht, wd)
+        r_img = np.zeros(n * ht * wd, np.float32)  # r(p): the largest ρ that can show at each pixel
+        np.maximum.at(r_img, pix[can_show], np.broadcast_to(rho_c, can_show.shape)[can_show])
+        tau = np.where(can_show, r_img[pix], np.inf).min(axis=0)
+        # A voxel no view can show is left as the hull has it (no view says anything about it).
+        drop = rho_c < self.slack * tau - 1e-6
+        if self.keep_unseen:
+            drop &= np.isfinite(tau)
+        keep.ravel()[cand[drop]] = False
+        return keep
+
+    # ------------------------------------------------------------------------------ step 4
+    def _redistance(self, sdf: np.ndarray, out_box: Box, original: Field, occ: np.ndarray, occ_o: np.ndarray,
+                    box: Box) -> np.ndarray:
+        """Write the signed distance of ``occ`` (over ``box``) into ``sdf`` (over ``out_box``) near the
+        voxels that differ from the original; returns those zone voxels as flat grid indices."""
+        spec, h, trunc = original.spec, original.spec.voxel_size, original.trunc
+        r = int(np.ceil(trunc / h)) + 2
+        flip = occ != occ_o
+        d_out = ndimage.distance_transform_edt(~occ)
+        d_in = ndimage.distance_transform_edt(occ)
+        local = np.where(occ, -(d_in - 0.5), d_out - 0.5).astype(np.float32)
+        if self.smooth > 0:
+            local = ndimage.gaussian_filter(local, self.smooth)
+        zone = ndimage.binary_dilation(flip, iterations=r)
+        sub = sdf[tuple(slice(b.start - o.start, b.stop - o.start) for b, o in zip(box, out_box))]
+        sub[zone] = np.clip(local[zone] * h, -trunc, trunc)
+        local_idx = np.stack(np.nonzero(zone), axis=1) + np.array([sl.start for sl in box])
+        return np.ravel_multi_index(tuple(local_idx.T), spec.shape)
+
+
+def opening_radius(solid: np.ndarray, r_max: float, slices: bool = False, tol: float = 1.0) -> np.ndarray:
+    """ρ (voxels) per voxel of a bool grid: the radius of the largest ball inside ``solid`` (voxel centres
+    strictly closer to its centre than its radius) that holds the voxel; 0 off ``solid``.
+
+    With D the distance of each voxel to the nearest empty one, the balls of radius r that fit are
+    centred on {D ≥ r}; their union is the voxels closer than r to that set (one distance transform per
+    radius level: steps of ½ voxel up to 4, then 1/8 of the radius, up to ``r_max``). ``tol`` (voxels)
+    widens each ball for the solid voxels only, so that the staircase of a digital sphere (a voxel
+    poking out of the round surface) does not count as a corner."""
+    sampling = (1.0, 1e6, 1.0) if slices else None  # slices: discs in each horizontal (y) plane
+    d = ndimage.distance_transform_edt(solid, sampling=sampling)
+    rho = np.zeros(solid.shape, np.float32)
+    rho[solid] = 1.0  # a voxel is its own ball of radius 1
+    for r in _levels(min(float(d.max()), r_max)):
+        centres = d >= r
+        if not centres.any():
+            break
+        inside = ndimage.distance_transform_edt(~centres, sampling=sampling) < r + tol
+        rho[inside & solid] = r
+    return rho
+
+
+def _levels(r_max: float) -> list[float]:
+    out, r = [], 1.5
+    while r <= r_max + 1e-9:
+        out.append(r)
+        r += 0.5 if r < 4 else max(0.5, round(r / 8 * 2) / 2)
+    return out
+
+
+def touch_region(edited: Views, original_views: Views, original: Field, masks: np.ndarray, depth_o: np.ndarray,
+                 tol: float) -> np.ndarray:
+    """Flat indices of the touch region T (as :mod:`.carve` defines it): voxels in some view's user mask
+    that in every view fall in the mask or lie hidden behind the original surface."""
+    cand, proj = hull_candidates(original.spec, original_views.rig, any_masks=masks,
+                                 all_masks=masks | original_views.silhouette | edited.silhouette,
+                                 return_projection=True)
+    if len(cand) == 0:
+        return cand
+    inmask = proj.lookup(masks, fill=False)
+    _, occluded = visibility(proj, depth_o, tol)
+    return cand[(inmask | occluded | ~proj.inside).all(axis=0)]
+
+
+def _box_of(flat: np.ndarray, spec: GridSpec) -> Box:
+    idx = np.unravel_index(flat, spec.shape)
+    return tuple(slice(int(i.min()), int(i.max()) + 1) for i in idx)
+
+
+def _union_box(spec: GridSpec, boxes: list[Box], pad: int = 0) -> Box:
+    lo = np.maximum(np.min([[sl.start for sl in b] for b in boxes], axis=0) - pad, 0)
+    hi = np.minimum(np.max([[sl.stop for sl in b] for b in boxes], axis=0) + pad, spec.resolution)
+    return tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))

@@ -1,0 +1,269 @@
+"""The user's glTF document kept whole: an edit changes only the primitives it touches (their kept
+triangles bit for bit as stored), adds the patch on a new node, and keeps nodes, skins, animations, morph
+targets and materials; the patch moves with the rig; OBJ/PLY inputs are written back as OBJ/PLY."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import trimesh
+from conftest import BUNDLED, CHARACTER, COW
+
+from preditor3d.asset import MeshError, Part, asset_from_parts, load_asset
+from preditor3d.document import (
+    PATCH_NODE,
+    default_suffix,
+    part_sources,
+    read_document,
+    world_matrices,
+    write_result,
+)
+from preditor3d.extract import ExtractConfig, assemble
+from preditor3d.fields import from_mesh
+from preditor3d.types import Field, GridSpec
+
+ROBOT = BUNDLED / "robot" / "RobotExpressive.glb"
+
+
+def notch_edit(path, part: str, resolution: int = 48, size: int = 8, config: ExtractConfig = ExtractConfig(patch_colors="texture", seamless=True, simplify=True),
+               asset=None, on_surface: bool = False):
+    """A local edit of a real mesh: a cube of ``size`` voxels emptied at the top corner of ``part``'s box
+    (``on_surface``: at its vertex farthest along +x+y+z)."""
+    asset = asset or load_asset(path)
+    spec = GridSpec.unit(resolution)
+    field = from_mesh(asset, spec)
+    k = asset.part_names.index(part)
+    pts = asset.vertices[asset.faces[asset.face_part == k]].reshape(-1, 3)
+    at = pts[np.argmax(pts.sum(axis=1))][None] if on_surface else pts.max(axis=0, keepdims=True)
+    idx = spec.to_index(at)[0]
+    sdf = field.sdf.copy()
+    lo = np.maximum(idx - size // 2, 0)
+    sdf[tuple(slice(a, a + size) for a in lo)] = field.trunc
+    meshes, _ = assemble(asset, Field(spec, sdf, field.color, field.trunc), field, config=config)
+    return asset, meshes
+
+
+@pytest.fixture(scope="module")
+def robot_head(tmp_path_factory):
+    asset, meshes = notch_edit(ROBOT, "Head_3")
+    out = tmp_path_factory.mktemp("robot") / "robot-edited.glb"
+    written = write_result(asset, meshes, out)
+    return asset, meshes, written
+
+
+@pytest.fixture(scope="module")
+def robot_hand(tmp_path_factory):
+    asset, meshes = notch_edit(ROBOT, "HandR_1", resolution=64, size=6, on_surface=True)
+    out = tmp_path_factory.mktemp("hand") / "robot-hand.glb"
+    return asset, meshes, write_result(asset, meshes, out)
+
+
+def accessor_data(doc, index):
+    return None if index is None else doc.read(index)
+
+
+def posed(gltf, joint_name: str, angle: float = 0.6) -> dict[int, np.ndarray]:
+    """World matrices with one joint turned by ``angle`` about its local x axis (a frame of some motion)."""
+    g = copy.deepcopy(gltf)
+    n = next(i for i, node in enumerate(g.nodes) if node.name == joint_name)
+    node = g.nodes[n]
+    q = np.array(node.rotation if node.rotation is not None else [0, 0, 0, 1.0])
+    turn = np.array([np.sin(angle / 2), 0, 0, np.cos(angle / 2)])
+    x1, y1, z1, w1 = q
+    x2, y2, z2, w2 = turn
+    node.rotation = [w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2, w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+                     w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2, w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2]
+    return world_matrices(g)
+
+
+def skinned(doc, node_index: int, world: dict[int, np.ndarray]) -> np.ndarray:
+    """Positions of a skinned node's mesh under the world matrices ``world`` (linear blend skinning)."""
+    g = doc.gltf
+    node = g.nodes[node_index]
+    prim = g.meshes[node.mesh].primitives[0]
+    skin = g.skins[node.skin]
+    v = doc.read(prim.attributes.POSITION).astype(np.float64)
+    j = doc.read(prim.attributes.JOINTS_0).astype(np.int64)
+    w = doc.read(prim.attributes.WEIGHTS_0).astype(np.float64)
+    ibm = doc.read(skin.inverseBindMatrices).astype(np.float64).reshape(-1, 4, 4).transpose(0, 2, 1)
+    mats = np.stack([world[skin.joints[k]] @ ibm[k] for k in range(len(skin.joints))])
+    vh = np.concatenate([v, np.ones((len(v), 1))], axis=1)
+    out = np.einsum("vk,vkij,vj->vi", w, mats[j], vh)
+    return out[:, :3]
+
+
+def test_the_robot_keeps_its_rig_animations_and_untouched_data(robot_head):
+    asset, meshes, written = robot_head
+    assert [p.name for p in written] == ["robot-edited.glb"]
+    before, after = read_document(ROBOT), read_document(written[0])
+    g0, g1 = before.gltf, after.gltf
+    assert len(g1.skins) == len(g0.skins) + 1 == 5 and len(g1.animations) == len(g0.animations) == 14
+    assert len(g1.nodes) == len(g0.nodes) + 1 and g1.nodes[-1].name == PATCH_NODE
+    for a0, a1 in zip(g0.animations, g1.animations):
+        assert a0.name == a1.name and len(a0.channels) == len(a1.channels)
+    for n0, n1 in zip(g0.nodes, g1.nodes):
+        assert (n0.name, n0.children, n0.translation, n0.rotation, n0.scale, n0.skin, n0.extras) == \
+               (n1.name, n1.children, n1.translation, n1.rotation, n1.scale, n1.skin, n1.extras)
+    assert len(g1.materials) == len(g0.materials) + 1
+    touched = {part_sources(asset, before)[k].node for k in meshes.cuts}
+    assert touched and touched <= {n for n, node in enumerate(g0.nodes) if node.name.startswith("Head_")}
+    for n, (n0, n1) in enumerate(zip(g0.nodes, g1.nodes)):
+        if n0.mesh is None:
+            continue
+        p0, p1 = g0.meshes[n0.mesh].primitives[0], g1.meshes[n1.mesh].primitives[0]
+        assert len(p0.targets or []) == len(p1.targets or [])  # morph targets kept, also where cut
+        if n not in touched:  # untouched: the very same data
+            for name, idx in p0.attributes.__dict__.items():
+                a, b = accessor_data(before, idx), accessor_data(after, getattr(p1.attributes, name))
+                assert (a is None and b is None) or np.array_equal(a, b)
+            assert np.array_equal(before.read(p0.indices), after.read(p1.indices))
+
+
+def test_cut_primitives_keep_their_triangles_bit_for_bit(robot_head):
+    asset, meshes, written = robot_head
+    before, after = read_document(ROBOT), read_document(written[0])
+    sources = part_sources(asset, before)
+    for k, cut in meshes.cuts.items():
+        s = sources[k]
+        p0 = before.gltf.meshes[s.mesh].primitives[0]
+        p1 = after.gltf.meshes[after.gltf.nodes[s.node].mesh].primitives[0]
+
+        def corner_rows(doc, prim):
+            cols = [doc.read(i).view(np.uint8).reshape(-1, doc.read(i).dtype.itemsize * doc.read(i).shape[1])
+                    for i in (prim.attributes.POSITION, prim.attributes.NORMAL)]
+            rows = np.concatenate(cols, axis=1)
+            f = doc.read(prim.indices).astype(np.int64).reshape(-1, 3)
+            return {rows[t].tobytes() for t in f}, f, rows
+
+        old, f0, rows0 = corner_rows(before, p0)
+        new, f1, _ = corner_rows(after, p1)
+        kept_whole = {rows0[t].tobytes() for t in f0[cut.whole]}
+        assert kept_whole <= new  # every untouched triangle is there with the input's own bytes
+        assert len(f1) == cut.whole.sum() + len(cut.faces)
+        # the morph targets were cut with the same vertices
+        for t0, t1 in zip(p0.targets, p1.targets):
+            assert after.read(t1["POSITION"]).shape[0] == after.read(p1.attributes.POSITION).shape[0]
+
+
+def test_the_patch_moves_with_the_bone_that_carries_the_head(robot_head):
+    asset, meshes, written = robot_head
+    doc = read_document(written[0])
+    g = doc.gltf
+    patch_node = len(g.nodes) - 1
+    skin = g.skins[g.nodes[patch_node].skin]
+    assert [g.nodes[j].name for j in skin.joints] == ["Head"]
+    rest = world_matrices(g)
+    n = len(meshes.patch.vertices)  # (copies where differently moving faces meet come after these)
+    np.testing.assert_allclose(skinned(doc, patch_node, rest)[:n], meshes.patch.vertices, atol=2e-6)
+    # turn the head: the seam (copies of kept vertices of parts under "Head") follows those parts exactly
+    moved = posed(g, "Head")
+    head4 = next(i for i, n in enumerate(g.nodes) if n.name == "Head_4")
+    expected = (moved[head4] @ np.linalg.inv(rest[head4]) @ np.c_[meshes.patch.vertices, np.ones(len(meshes.patch.vertices))].T).T[:, :3]
+    got = skinned(doc, patch_node, moved)[:n]
+    seam = meshes.patch.seam
+    assert seam.sum() > 10
+    np.testing.assert_allclose(got, expected, atol=2e-6)
+    assert np.abs(got - meshes.patch.vertices).max() > 1e-3  # it really moved
+
+
+def test_a_skinned_part_gives_its_joints_and_weights_to_the_patch(robot_hand):
+    asset, meshes, written = robot_hand
+    doc = read_document(written[0])
+    g = doc.gltf
+    hand = next(i for i, n in enumerate(g.nodes) if n.name == "HandR_1")
+    patch_node = len(g.nodes) - 1
+    joints = {g.nodes[j].name for j in g.skins[g.nodes[patch_node].skin].joints}
+    assert joints <= {g.nodes[j].name for j in g.skins[g.nodes[hand].skin].joints} and joints
+    w = doc.read(g.meshes[g.nodes[patch_node].mesh].primitives[0].attributes.WEIGHTS_0)
+    np.testing.assert_allclose(w.sum(axis=1), 1.0, atol=1e-6)
+    # under a pose, seam copies land exactly on their kept twins of the hand (the seam stays closed)
+    moved = posed(g, sorted(joints)[0])
+    kept = skinned(doc, hand, moved)
+    offsets = np.cumsum([0] + [len(p.mesh.vertices) for p in asset.parts])
+    of_hand = (np.searchsorted(offsets, meshes.patch.source, side="right") - 1) == asset.part_names.index("HandR_1")
+    got = skinned(doc, patch_node, moved)[:len(of_hand)][meshes.patch.seam & of_hand]
+    d = np.linalg.norm(got[:, None] - kept[None], axis=2).min(axis=1)
+    scale = np.ptp(kept, axis=0).max()
+    assert len(d) > 5 and d.max() < 1e-5 * scale
+
+
+def test_character_document_keeps_materials_and_gets_a_pbr_patch(tmp_path):
+    asset, meshes = notch_edit(CHARACTER, "antenna")
+    written = write_result(asset, meshes, tmp_path / "character-edited.glb")
+    doc = read_document(written[0])
+    g0 = read_document(CHARACTER).gltf
+    g = doc.gltf
+    assert len(g.images) == len(g0.images) + 1 and len(g.textures) == len(g0.textures) + 1
+    mat = g.materials[-1]
+    src = g0.materials[g0.meshes[g0.nodes[part_sources(asset, read_document(CHARACTER))[meshes.patch.material_part]
+                                             .node].mesh].primitives[0].material]
+    assert mat.pbrMetallicRoughness.metallicFactor == (src.pbrMetallicRoughness.metallicFactor
+                                                       if src.pbrMetallicRoughness.metallicFactor is not None else 1.0)
+    assert mat.pbrMetallicRoughness.baseColorTexture.index == len(g.textures) - 1
+    # the animated node that carries the antenna (no skin's joint) carries the patch as its child
+    patch_node = len(g.nodes) - 1
+    parent = next(i for i, n in enumerate(g.nodes) if patch_node in (n.children or []))
+    assert g.nodes[parent].name in {n.name for n in g0.nodes} and g.nodes[patch_node].skin is None
+    world = world_matrices(g)
+    pos = doc.read(g.meshes[g.nodes[patch_node].mesh].primitives[0].attributes.POSITION).astype(np.float64)
+    np.testing.assert_allclose((pos @ world[patch_node][:3, :3].T + world[patch_node][:3, 3])[:len(meshes.patch.vertices)],
+                               meshes.patch.vertices, atol=1e-5)
+    back = load_asset(written[0])
+    assert sorted(back.part_names) == sorted(list(meshes)[:-1] + [PATCH_NODE])
+    assert {len(p.mesh.faces) for p in back.parts if p.name == PATCH_NODE} == {len(meshes.patch.faces)}
+
+
+def test_a_still_document_gets_the_patch_on_a_root_node(tmp_path):
+    duck = BUNDLED / "duck" / "Duck.glb"
+    asset, meshes = notch_edit(duck, load_asset(duck).part_names[0], resolution=32, on_surface=True)
+    assert meshes.patch is not None
+    g = read_document(write_result(asset, meshes, tmp_path / "duck.glb")[0]).gltf
+    assert g.nodes[-1].name == PATCH_NODE and g.nodes[-1].skin is None
+    assert len(g.nodes) - 1 in g.scenes[g.scene or 0].nodes and len(g.skins) == 0
+
+
+def test_gltf_output_is_json_and_bin_and_vertex_colours_need_no_texture(tmp_path):
+    asset, meshes = notch_edit(CHARACTER, "antenna", config=ExtractConfig(patch_colors="vertex", seamless=True, simplify=True))
+    written = write_result(asset, meshes, tmp_path / "out.gltf")
+    assert [p.name for p in written] == ["out.gltf", "out.bin"]
+    doc = read_document(written[0])
+    assert doc.gltf.buffers[0].byteLength == len(doc.blob)
+    prim = doc.gltf.meshes[doc.gltf.nodes[-1].mesh].primitives[0]
+    assert prim.attributes.COLOR_0 is not None and prim.attributes.TEXCOORD_0 is None
+    assert len(doc.gltf.images) == len(read_document(CHARACTER).gltf.images)
+
+
+def test_obj_and_ply_inputs_are_written_back_in_their_own_format(tmp_path):
+    assert default_suffix(COW) == ".obj" and default_suffix(ROBOT) == ".glb"
+    asset, meshes = notch_edit(COW, load_asset(COW).part_names[0], resolution=40)
+    written = write_result(asset, meshes, tmp_path / "cow-edited.obj")
+    assert {p.suffix for p in written} >= {".obj", ".mtl", ".png"}
+    back = load_asset(written[0])
+    assert len(back.faces) == sum(len(m.faces) for m in meshes.values())
+    # the kept vertices read back as they were (OBJ text with the digits the input had)
+    orig = {tuple(v) for v in np.round(load_asset(COW).parts[0].mesh.vertices, 6)}
+    got = {tuple(v) for v in np.round(back.parts[0].mesh.vertices, 6)}
+    assert len(orig & got) > 0.9 * len(orig)
+    ply_in = tmp_path / "ball.ply"
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    ply_in.write_bytes(trimesh.exchange.ply.export_ply(ball))
+    asset = load_asset(ply_in)
+    asset, meshes = notch_edit(ply_in, asset.part_names[0], resolution=32, asset=asset)
+    assert default_suffix(ply_in) == ".ply"
+    written = write_result(asset, meshes, tmp_path / "ball-edited.ply")
+    assert [p.name for p in written] == ["ball-edited.ply"]
+    assert len(load_asset(written[0]).faces) == sum(len(m.faces) for m in meshes.values())
+
+
+def test_bad_outputs_are_refused_in_one_line_and_write_nothing(tmp_path):
+    asset, meshes = notch_edit(COW, load_asset(COW).part_names[0], resolution=32)
+    with pytest.raises(MeshError, match="needs a glTF or GLB input") as exc:
+        write_result(asset, meshes, tmp_path / "cow.gltf")
+    assert "\n" not in str(exc.value)
+    with pytest.raises(MeshError, match="would overwrite the input"):
+        write_result(asset, meshes, COW)
+    assert not list(tmp_path.iterdir())
+    plain = asset_from_parts([Part("p", p.mesh) for p in asset.parts])  # no file behind it: through trimesh
+    assert write_result(plain, dict(meshes), tmp_path / "x.glb") == [tmp_path / "x.glb"]

@@ -1,0 +1,148 @@
+"""The model-free ``fit`` reconstruction: carving's hull reduced to the largest-ball shape its silhouettes
+allow. A sphere added on a box comes out a sphere (not the rounded box of the hull), inside the hull,
+with the edited views' silhouettes kept and the field the original's bit for bit away from the edit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from conftest import coloured
+from scipy import ndimage
+
+from preditor3d.asset import Part, asset_from_parts
+from preditor3d.cameras import four_view_rig
+from preditor3d.fields import from_mesh
+from preditor3d.reconstruct import CarveReconstructor
+from preditor3d.reconstruct.fit import FitReconstructor, opening_radius
+from preditor3d.render import render
+from preditor3d.types import GridSpec, PatchedField, UserMasks
+from preditor3d.voxels import hull_candidates, project
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """A pedestal and a pole at a corner (the original, spanning the unit cube) and a ball resting on the
+    pedestal, overhanging it (the edit), 4 views of 128 px, A = 64."""
+    slab = trimesh.creation.box(extents=(0.3, 0.3, 0.3))
+    slab.apply_translation([0.0, -0.35, 0.0])
+    pole = trimesh.creation.box(extents=(0.08, 1.0, 0.08))
+    pole.apply_translation([0.46, 0.0, 0.46])
+    box = coloured(trimesh.util.concatenate([slab, pole]), (200, 180, 60))
+    ball = coloured(trimesh.creation.icosphere(subdivisions=4, radius=0.2), (40, 60, 220))
+    ball.apply_translation([0.0, -0.2 + 0.19, 0.0])
+    original = asset_from_parts([Part("box", box)])
+    frame = original.frame
+    edited = asset_from_parts([Part("box", box), Part("ball", ball)], frame=frame)
+    ball_only = asset_from_parts([Part("ball", ball)], frame=frame)
+    rig = four_view_rig(edited.radius, 128)
+    views_o, views_e = render(original, rig), render(edited, rig)
+    ball_px = np.isin(views_e.face_id, np.flatnonzero(edited.face_part == 1))
+    masks = UserMasks.of(ndimage.binary_dilation(ball_px, np.ones((1, 3, 3), bool), iterations=4), views_o)
+    spec = GridSpec.unit(64)
+    field_o = from_mesh(original, spec)
+    out = dict(rig=rig, spec=spec, views_o=views_o, views_e=views_e, masks=masks, field_o=field_o,
+               truth=from_mesh(edited, spec), ball=from_mesh(ball_only, spec))
+    out["carve"] = CarveReconstructor().reconstruct(views_e, views_o, field_o, masks)
+    out["fit"] = FitReconstructor().reconstruct(views_e, views_o, field_o, masks)
+    return out
+
+
+def _iou(a, b) -> float:
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
+def test_the_added_ball_is_a_ball_not_the_hull(scene):
+    s = scene
+    near = ndimage.binary_dilation(s["ball"].sdf < 0, iterations=4)
+    truth = (s["truth"].sdf < 0) & near
+    carve, fit = (s["carve"].sdf < 0) & near, (s["fit"].sdf < 0) & near
+    assert _iou(fit, truth) > _iou(carve, truth) and _iou(fit, truth) > 0.85
+    # the hull's extra volume (its corners, seen from 45°, and the skirt every view sees hidden under the
+    # ball) is gone, at the price of a few voxels where the ball meets the pedestal
+    assert (fit & ~truth).sum() < 0.2 * (carve & ~truth).sum()
+    assert (truth & ~fit).sum() < 0.25 * truth.sum()
+
+
+def test_fit_stays_inside_the_hull_and_keeps_the_original(scene):
+    """Up to the smoothing of the re-computed distance (a voxel at the surface may flip), nothing grows
+    outside carving's hull and no voxel of the original is removed."""
+    s = scene
+    h = s["spec"].voxel_size
+    fit, carve, orig = s["fit"].sdf < 0, s["carve"].sdf < 0, s["field_o"].sdf < 0
+    grown, lost = fit & ~carve, orig & ~fit & carve
+    assert grown.sum() < 0.01 * carve.sum() and (np.abs(s["carve"].sdf[grown]) < h).all()
+    assert lost.sum() < 0.01 * orig.sum() and (np.abs(s["field_o"].sdf[lost]) < h).all()
+
+
+def test_every_silhouette_pixel_keeps_a_voxel(scene):
+    """The new-content pixels that carving's voxel centres cover are still covered after fitting."""
+    s = scene
+    spec, rig = s["spec"], s["rig"]
+
+    def covered(field):
+        flat = np.flatnonzero((field.sdf < 0).ravel())
+        proj = project(spec.flat_centers(flat), rig)
+        img = np.zeros(len(rig) * 128 * 128, bool)
+        img[proj.pixel(128, 128)[proj.inside]] = True
+        return img.reshape(len(rig), 128, 128)
+
+    new_px = s["views_e"].silhouette & ~s["views_o"].silhouette
+    before, after = covered(s["carve"]) & new_px, covered(s["fit"]) & new_px
+    assert before.sum() > 500
+    assert (after & before).sum() >= 0.98 * before.sum()
+
+
+def test_far_from_the_masks_the_field_is_the_original_bit_for_bit(scene):
+    s = scene
+    fe, orig = s["fit"], s["field_o"]
+    assert isinstance(fe, PatchedField) and fe.base is orig
+    hull = np.zeros(s["spec"].shape, dtype=bool)
+    hull.ravel()[hull_candidates(s["spec"], s["rig"], any_masks=np.asarray(s["masks"]))] = True
+    zone = ~ndimage.binary_dilation(hull, iterations=int(np.ceil(orig.trunc / s["spec"].voxel_size)) + 3)
+    assert zone.sum() > 0.3 * zone.size
+    np.testing.assert_array_equal(fe.sdf[zone], orig.sdf[zone])
+    np.testing.assert_array_equal(fe.color[zone], orig.color[zone])
+
+
+def test_the_new_surface_takes_the_ball_colour(scene):
+    s = scene
+    fe, h = s["fit"], s["spec"].voxel_size
+    surf = (np.abs(fe.sdf) < 0.5 * h) & (s["ball"].sdf < h) & (s["field_o"].sdf >= s["field_o"].trunc)
+    ball_rgb = np.median(s["views_e"].rgb[s["views_e"].silhouette & ~s["views_o"].silhouette], axis=0)
+    err = np.abs(fe.color[surf] - ball_rgb).max(axis=1)
+    assert surf.sum() > 200 and np.median(err) < 0.02 and np.percentile(err, 90) < 0.1
+
+
+def test_empty_masks_return_the_original(scene):
+    s = scene
+    empty = np.zeros(np.asarray(s["masks"]).shape, bool)
+    assert FitReconstructor().reconstruct(s["views_e"], s["views_o"], s["field_o"], empty) is s["field_o"]
+
+
+def test_identical_views_change_almost_nothing(scene):
+    s = scene
+    fe = FitReconstructor().reconstruct(s["views_o"], s["views_o"], s["field_o"], s["masks"])
+    flips = (fe.sdf < 0) != (s["field_o"].sdf < 0)
+    assert flips.sum() <= 60  # silhouette-edge voxels, where pixel and voxel centres disagree
+    assert (np.abs(s["field_o"].sdf[flips]) < 2 * s["spec"].voxel_size).all()
+
+
+def test_opening_radius_of_a_ball_and_of_the_hull_of_a_ball():
+    a, r = 48, 14.0
+    g = np.indices((a, a, a)) - (a - 1) / 2
+    ball = (g ** 2).sum(axis=0) < r * r
+    rho = opening_radius(ball, 20.0)
+    core = (g ** 2).sum(axis=0) < (r - 2) ** 2
+    assert rho[core].min() >= r - 1.5 and np.median(rho[ball]) >= r - 1.5 and (rho[~ball] == 0).all()
+    # two orthogonal cylinders (a ball's hull from views along x and z) opened at the ball's radius: the ball
+    hull = (g[0] ** 2 + g[1] ** 2 < r * r) & (g[1] ** 2 + g[2] ** 2 < r * r)
+    rho = opening_radius(hull, 20.0)
+    opened = rho >= rho.max()  # the largest level (radius levels are 1/8 of the radius apart up there)
+    assert _iou(opened, ball) > _iou(hull, ball) + 0.05 and _iou(opened, ball) > 0.8
+
+
+def test_shape_errors(scene):
+    s = scene
+    with pytest.raises(ValueError, match="user masks must be"):
+        FitReconstructor().reconstruct(s["views_e"], s["views_o"], s["field_o"], np.asarray(s["masks"])[:3])
