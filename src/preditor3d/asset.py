@@ -284,10 +284,16 @@ def write_scene(meshes: dict[str, trimesh.Trimesh], out: str | Path) -> list[Pat
         files = export_files(scene, out)
     except MeshFileError as exc:
         raise MeshError(str(exc)) from None
-    out.parent.mkdir(parents=True, exist_ok=True)
+    return write_files(files, out.parent)
+
+
+def write_files(files: dict[str, bytes], folder: Path) -> list[Path]:
+    """Write named byte strings into ``folder``, each atomically (a temp file renamed on success); returns
+    the paths written."""
+    folder.mkdir(parents=True, exist_ok=True)
     written = []
     for name, data in files.items():
-        target = out.parent / name
+        target = folder / name
         tmp = target.with_name(f".{target.name}.partial")
         try:
             tmp.write_bytes(data)

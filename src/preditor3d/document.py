@@ -759,7 +759,7 @@ def write_result(asset: Asset, assembled, out: str | Path) -> list[Path]:
     atomically; never over the input or its companion files). A glTF/GLB input written as .glb/.gltf is
     its own document with only the touched primitives changed and the patch on a new node; other inputs
     or formats go through trimesh (OBJ + MTL + textures, PLY, GLB)."""
-    from .asset import write_scene
+    from .asset import write_files, write_scene
     from .meshfiles import MeshFileError, check_representable, companions
 
     out = Path(out)
@@ -784,18 +784,7 @@ def write_result(asset: Asset, assembled, out: str | Path) -> list[Path]:
         raise MeshError("a .gltf output needs a glTF or GLB input; write .glb for this one")
     else:
         return write_scene(dict(assembled), out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    written = []
-    for name, data in files.items():
-        target = out.parent / name
-        tmp = target.with_name(f".{target.name}.partial")
-        try:
-            tmp.write_bytes(data)
-            tmp.replace(target)
-        finally:
-            tmp.unlink(missing_ok=True)
-        written.append(target)
-    return written
+    return write_files(files, out.parent)
 
 
 def summary_of(path: Path) -> dict:
