@@ -3,7 +3,9 @@
 One walk through the app as a user: upload a shipped mesh, brush a mask on each of the 4 views, upload 4
 edited views (a ground-truth case's), run at resolution 64, get a valid GLB back, edit the result again
 (this time with a 2×2 sheet), download the recipe, and go back to step 0. Screenshots of each step go to
-docs/app-*.png (the README shows them). Skips only where chromium or Playwright cannot run here.
+a temporary folder, or, with ``PREDITOR3D_SCREENSHOTS=docs``, to docs/app-*.png (the README shows them:
+a test run never rewrites files of the checkout otherwise). Skips only where chromium or Playwright
+cannot run here.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import re
 import shutil
 import socket
 import struct
+import tempfile
 import time
 import zipfile
 from pathlib import Path
@@ -30,7 +33,8 @@ sync_api = pytest.importorskip("playwright.sync_api", reason="the browser test n
 from conftest import CHARACTER
 
 pytestmark = pytest.mark.filterwarnings("ignore::Warning:gradio.queueing")  # Gradio's own pandas notices
-DOCS = Path(__file__).resolve().parent.parent / "docs"
+DOCS = (Path(__file__).resolve().parent.parent / "docs" if os.environ.get("PREDITOR3D_SCREENSHOTS") == "docs"
+        else Path(tempfile.mkdtemp(prefix="preditor3d-app-shots-")))
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
                  "--disable-sync", "--no-first-run"]
 ZOOM = 0.9  # the image editor shows the 256² view at 90 % in the middle of its canvas
