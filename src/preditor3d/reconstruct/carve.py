@@ -27,7 +27,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..types import Field, GridSpec, PatchedField, Views
-from ..voxels import depth_voxel, field_depth, hull_candidates, mark_edited, project, visibility
+from ..voxels import Projection, depth_voxel, field_depth, hull_candidates, mark_edited, project, visibility
 
 
 @dataclass
@@ -54,20 +54,9 @@ class CarveReconstructor:
         depth_o = original_views.depth if original_views.depth is not None else field_depth(original, rig)
 
         # --- the touch region T -------------------------------------------------------------------
-        # Candidates: in some view's mask, and in every view on the mask or on either silhouette (a voxel
-        # can only hide behind the original object, and new content lies on the edited one).
-        cand, proj = hull_candidates(spec, rig, any_masks=masks,
-                                     all_masks=masks | original_views.silhouette | edited.silhouette,
-                                     return_projection=True)
+        cand, proj = touch_region(edited, original_views, original, masks, depth_o, tol)
         if len(cand) == 0:
             return original
-        inmask = proj.lookup(masks, fill=False)
-        _, occluded = visibility(proj, depth_o, tol)
-        touch = (inmask | occluded | ~proj.inside).all(axis=0)
-        cand = cand[touch]
-        if len(cand) == 0:
-            return original
-        proj = proj.subset(touch)
 
         # --- carving rules 1–3 --------------------------------------------------------------------
         cover = proj.lookup(edited.silhouette, fill=True)  # off-image views do not carve
@@ -178,6 +167,23 @@ class CarveReconstructor:
             src = vox[seen]
             _, nn = cKDTree(spec.flat_centers(src)).query(spec.flat_centers(unseen))
             patch[at(unseen)] = patch[at(src[nn])]
+
+
+def touch_region(edited: Views, original_views: Views, original: Field, masks: np.ndarray, depth_o: np.ndarray,
+                 tol: float) -> tuple[np.ndarray, Projection | None]:
+    """The touch region T: flat indices of the voxels in some view's user mask that in every view fall in
+    the mask or lie hidden behind the original surface, and their projection. Candidates come from the
+    hull of the masks and both silhouettes (a voxel can only hide behind the original object, and new
+    content lies on the edited one)."""
+    cand, proj = hull_candidates(original.spec, original_views.rig, any_masks=masks,
+                                 all_masks=masks | original_views.silhouette | edited.silhouette,
+                                 return_projection=True)
+    if len(cand) == 0:
+        return cand, None
+    inmask = proj.lookup(masks, fill=False)
+    _, occluded = visibility(proj, depth_o, tol)
+    touch = (inmask | occluded | ~proj.inside).all(axis=0)
+    return cand[touch], proj.subset(touch)
 
 
 def _gradient_at(sdf: np.ndarray, flat: np.ndarray) -> np.ndarray:

@@ -48,12 +48,10 @@ from ..types import Field, GridSpec, PatchedField, Views
 from ..voxels import (
     edited_box,
     field_depth,
-    hull_candidates,
     mark_edited,
     project,
-    visibility,
 )
-from .carve import CarveReconstructor
+from .carve import CarveReconstructor, touch_region
 from .color import ColorConfig, paint_surface
 
 Box = tuple[slice, slice, slice]
@@ -110,7 +108,7 @@ class FitReconstructor:
         rig = original_views.rig
         depth_o = original_views.depth if original_views.depth is not None else field_depth(original, rig)
         masks = np.asarray(user_masks, dtype=bool)
-        cand = touch_region(edited, original_views, original, masks, depth_o, self.tol_voxels * h)
+        cand, _ = touch_region(edited, original_views, original, masks, depth_o, self.tol_voxels * h)
 
         occ_h = hull.sdf_in(box) < 0
         occ_o = original.sdf_in(box) < 0
@@ -238,20 +236,6 @@ def _levels(r_max: float) -> list[float]:
         out.append(r)
         r += 0.5 if r < 4 else max(0.5, round(r / 8 * 2) / 2)
     return out
-
-
-def touch_region(edited: Views, original_views: Views, original: Field, masks: np.ndarray, depth_o: np.ndarray,
-                 tol: float) -> np.ndarray:
-    """Flat indices of the touch region T (as :mod:`.carve` defines it): voxels in some view's user mask
-    that in every view fall in the mask or lie hidden behind the original surface."""
-    cand, proj = hull_candidates(original.spec, original_views.rig, any_masks=masks,
-                                 all_masks=masks | original_views.silhouette | edited.silhouette,
-                                 return_projection=True)
-    if len(cand) == 0:
-        return cand
-    inmask = proj.lookup(masks, fill=False)
-    _, occluded = visibility(proj, depth_o, tol)
-    return cand[(inmask | occluded | ~proj.inside).all(axis=0)]
 
 
 def _box_of(flat: np.ndarray, spec: GridSpec) -> Box:
