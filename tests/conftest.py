@@ -9,8 +9,11 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 import shutil
+import socket
 import subprocess
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -158,3 +161,31 @@ def console_script() -> str:
     if found is None:
         pytest.skip("the preditor3d console script is not installed (pip install -e .)")
     return found
+
+
+def free_port() -> int:
+    """A loopback port nobody listens on now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def served_app(work: Path, max_upload_mb: int):
+    """The web app serving on a free loopback port from a new work folder ``work``; yields (url, work,
+    blocks). The environment variables the server sets are undone afterwards."""
+    from preditor3d.app.files import prepare_work_folder
+    from preditor3d.app.server import ServeSettings, launch
+
+    with pytest.MonkeyPatch.context() as mp:
+        for key in ("GRADIO_TEMP_DIR", "GRADIO_ANALYTICS_ENABLED", "HF_HUB_OFFLINE"):
+            value = os.environ.get(key)  # recorded, so that what the server sets is undone afterwards
+            mp.setenv(key, value or "")
+            if value is None:
+                mp.delenv(key)
+        work = prepare_work_folder(work)
+        blocks, url = launch(ServeSettings(port=free_port(), max_upload_mb=max_upload_mb), work, block=False)
+        try:
+            yield url, work, blocks
+        finally:
+            blocks.close()

@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import socket
 import sys
 import urllib.error
 import urllib.request
@@ -19,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import CHARACTER, COW
+from conftest import CHARACTER, COW, served_app
 from PIL import Image
 
 from preditor3d.app import APP_EXTRA_HINT, ServeError, add_serve_parser, run_serve
@@ -310,29 +308,11 @@ def test_recipe_reruns_through_the_cli_to_the_same_mesh(work, tmp_path):
 
 
 # ------------------------------------------------------------------------------------ over HTTP
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def served(tmp_path_factory):
     pytest.importorskip("gradio")
-    from preditor3d.app.server import ServeSettings, launch
-
-    with pytest.MonkeyPatch.context() as mp:
-        for key in ("GRADIO_TEMP_DIR", "GRADIO_ANALYTICS_ENABLED", "HF_HUB_OFFLINE"):
-            value = os.environ.get(key)  # recorded, so that what the server sets is undone afterwards
-            mp.setenv(key, value or "")
-            if value is None:
-                mp.delenv(key)
-        work = prepare_work_folder(tmp_path_factory.mktemp("served") / "work")
-        blocks, url = launch(ServeSettings(port=free_port(), max_upload_mb=1), work, block=False)
-        try:
-            yield url, work, blocks
-        finally:
-            blocks.close()
+    with served_app(tmp_path_factory.mktemp("served") / "work", max_upload_mb=1) as app:
+        yield app
 
 
 def http(url: str, data: bytes | None = None, headers: dict | None = None) -> tuple[int, bytes]:

@@ -15,7 +15,6 @@ import json
 import os
 import re
 import shutil
-import socket
 import struct
 import tempfile
 import time
@@ -30,7 +29,7 @@ pytest.importorskip("gradio", reason="the web app needs Gradio: pip install 'pre
 sync_api = pytest.importorskip("playwright.sync_api", reason="the browser test needs Playwright: "
                                "pip install 'preditor3d[app]'")
 
-from conftest import CHARACTER
+from conftest import CHARACTER, served_app
 
 pytestmark = pytest.mark.filterwarnings("ignore::Warning:gradio.queueing")  # Gradio's own pandas notices
 DOCS = (Path(__file__).resolve().parent.parent / "docs" if os.environ.get("PREDITOR3D_SCREENSHOTS") == "docs"
@@ -49,29 +48,10 @@ def chromium_path() -> str:
                 "downloads a browser")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    from preditor3d.app.files import prepare_work_folder
-    from preditor3d.app.server import ServeSettings, launch
-
-    with pytest.MonkeyPatch.context() as mp:
-        for key in ("GRADIO_TEMP_DIR", "GRADIO_ANALYTICS_ENABLED", "HF_HUB_OFFLINE"):
-            value = os.environ.get(key)  # recorded, so that what the server sets is undone afterwards
-            mp.setenv(key, value or "")
-            if value is None:
-                mp.delenv(key)
-        work = prepare_work_folder(tmp_path_factory.mktemp("app") / "work")
-        blocks, url = launch(ServeSettings(port=free_port(), max_upload_mb=50), work, block=False)
-        try:
-            yield url, work
-        finally:
-            blocks.close()
+    with served_app(tmp_path_factory.mktemp("app") / "work", max_upload_mb=50) as (url, work, _):
+        yield url, work
 
 
 @pytest.fixture(scope="module")
