@@ -678,3 +678,24 @@ def test_run_edit_uses_the_cache_unless_told_not_to(cache_case):
     second = run(True)
     _same_field(first.field_i, second.field_i)
     _same_field(first.field_i, from_mesh(asset, GridSpec.unit(32)))
+
+
+def test_sparse_colour_and_distance_reads_at_voxels_equal_the_dense_field():
+    """The original's field keeps colour on its band only; reads at voxels (on and off the band) equal
+    the dense arrays, without building them."""
+    both, _ = sphere_and_hat()
+    field = from_mesh(asset_from_parts(both), GridSpec.unit(32))
+    rng = np.random.default_rng(0)
+    flat = np.concatenate([rng.integers(0, field.sdf.size, 300), field.band_index[::7]])
+    got = field.color_at(flat)
+    assert "color" not in field.__dict__
+    np.testing.assert_array_equal(got, field.color.reshape(-1, 3)[flat])
+    np.testing.assert_array_equal(field.sdf_at(flat), field.sdf.reshape(-1)[flat])
+
+
+def test_marching_cubes_without_colours_gives_the_same_surface(sphere_field):
+    field = sphere_field[1]
+    with_colours = marching_cubes(field)
+    bare = marching_cubes(field, colors=False)
+    np.testing.assert_array_equal(bare.vertices, with_colours.vertices)
+    np.testing.assert_array_equal(bare.faces, with_colours.faces)

@@ -186,3 +186,33 @@ def test_lift_is_one_step_visibility_plus_geometric_evidence(scene):
                                     lift_region(emptied, none, rig))
     np.testing.assert_array_equal(a_i.data, b_i.data)
     np.testing.assert_array_equal(a_e.data, b_e.data)
+
+
+def test_blocks_taken_whole_give_the_voxel_by_voxel_mask(monkeypatch):
+    """Solid blocks no view can see, wholly in the region's hull, are taken without testing their voxels:
+    the mask equals the voxel-by-voxel one, and blocks are taken (a big hidden interior)."""
+    import trimesh
+
+    import preditor3d.lift as lift_mod
+    from preditor3d.asset import Part
+
+    ball = asset_from_parts([Part("ball", trimesh.creation.icosphere(subdivisions=4, radius=1.0))])
+    rig = four_view_rig(ball.radius, 128)
+    views = render(ball, rig)
+    spec = GridSpec.unit(128)
+    field = from_mesh(ball, spec)
+    regions = views.silhouette.copy()
+    regions[:, :, :50] = False  # part of the ball in each view
+    taken = []
+    real_write = lift_mod._HiddenBlocks.write
+
+    def write(self, out):
+        taken.extend(self.taken)
+        real_write(self, out)
+
+    monkeypatch.setattr(lift_mod._HiddenBlocks, "write", write)
+    fast = lift_region(field, regions, rig, depth=views.depth)
+    assert sum(len(t) for t in taken) > 0
+    monkeypatch.setattr(lift_mod._HiddenBlocks, "__call__", lambda self, bidx, *a: np.ones(len(bidx), bool))
+    full = lift_region(field, regions, rig, depth=views.depth)
+    np.testing.assert_array_equal(fast.data, full.data)

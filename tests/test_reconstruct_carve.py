@@ -164,3 +164,81 @@ def test_works_without_depth_on_the_original_views(scene):
     edited = Views(rgb=s["views_body"].rgb, alpha=s["views_body"].alpha, rig=s["rig"])
     fe = CarveReconstructor().reconstruct(edited, plain, s["field_hat"], s["masks"])
     assert iou(fe.occupancy, s["field_body"].occupancy) > 0.98
+
+
+@pytest.mark.parametrize("edit", ["remove", "add", "recolour"])
+def test_inert_blocks_are_skipped_without_changing_the_result(scene, monkeypatch, edit):
+    """The coarse test drops blocks that no rule can change; the field it gives equals, bit for bit, the
+    one of the voxel-by-voxel test on every block (and it does drop blocks)."""
+    import preditor3d.reconstruct.carve as carve
+
+    s = scene
+    if edit == "remove":
+        args = (s["views_body"], s["views_hat"], s["field_hat"], s["masks"])
+    elif edit == "add":
+        args = (s["views_hat"], s["views_body"], s["field_body"], s["masks"])
+    else:
+        green = Part("hat", coloured(s["both"][1].mesh, (40, 200, 40)))
+        args = (render(asset_from_parts([s["both"][0], green], frame=s["frame"]), s["rig"]), s["views_hat"],
+                s["field_hat"], s["masks"])
+    dropped = []
+    real = carve.inert_test
+
+    def counting(*a, **k):
+        test = real(*a, **k)
+
+        def wrapped(bidx, blocks, b, rad_px):
+            keep = test(bidx, blocks, b, rad_px)
+            dropped.append(int((~keep).sum()))
+            return keep
+        return wrapped
+
+    monkeypatch.setattr(carve, "inert_test", counting)
+    fast = CarveReconstructor().reconstruct(*args)
+    monkeypatch.setattr(carve, "inert_test", lambda *a, **k: lambda bidx, *_: np.ones(len(bidx), bool))
+    full = CarveReconstructor().reconstruct(*args)
+    assert sum(dropped) > 0
+    np.testing.assert_array_equal(fast.sdf, full.sdf)
+    np.testing.assert_array_equal(fast.color, full.color)
+
+
+def test_flip_clusters_are_far_apart_and_cover_every_flip():
+    from preditor3d.reconstruct.carve import _clusters
+
+    rng = np.random.default_rng(3)
+    idx = np.concatenate([rng.integers(0, 12, (40, 3)), rng.integers(60, 70, (30, 3)), [[100, 5, 5], [5, 100, 100]]])
+    groups = _clusters(idx, 8)
+    assert sorted(np.concatenate(groups).tolist()) == list(range(len(idx)))
+    assert len(groups) == 4
+    for i, g in enumerate(groups):
+        for h in groups[i + 1:]:
+            gap = np.abs(idx[g][:, None, :] - idx[h][None, :, :]).max(axis=-1)  # Chebyshev distance
+            assert gap.min() > 8
+
+
+def test_redistancing_per_cluster_equals_one_box(scene):
+    """The signed distance written around scattered flips, computed per cluster, equals the one computed
+    in the flips' common bounding box (to float rounding)."""
+    s = scene
+    orig = s["field_hat"]
+    spec, h = orig.spec, orig.spec.voxel_size
+    rng = np.random.default_rng(0)
+    near = np.flatnonzero(np.abs(orig.sdf) < h)
+    flip = np.sort(rng.choice(near, 12, replace=False))
+    rec = CarveReconstructor()
+    box = rec._zone_box(spec, orig.trunc, flip)
+    patch = np.array(orig.sdf_in(box), copy=True)
+    _, zone = rec._resample_sdf(patch, box, orig, flip, box)
+    # the oracle: one distance transform over the whole box
+    occ = orig.sdf[box] < 0
+    idx = np.stack(np.unravel_index(flip, spec.shape), axis=1) - [sl.start for sl in box]
+    occ[tuple(idx.T)] ^= True
+    local = np.where(occ, -(ndimage.distance_transform_edt(occ) - 0.5),
+                     ndimage.distance_transform_edt(~occ) - 0.5) * h
+    local = ndimage.gaussian_filter(local, rec.smooth)
+    r = int(np.ceil(orig.trunc / h)) + 2
+    seed = np.zeros(occ.shape, bool)
+    seed[tuple(idx.T)] = True
+    np.testing.assert_array_equal(zone, ndimage.binary_dilation(seed, iterations=r))
+    np.testing.assert_allclose(patch[zone], np.clip(local[zone], -orig.trunc, orig.trunc), atol=1e-6)
+    np.testing.assert_array_equal(patch[~zone], orig.sdf[box][~zone])

@@ -138,7 +138,7 @@ def test_protocol_reconstructs_the_edited_views_on_the_originals_grid(tiny, view
     rec = GTRReconstructor(generator=tiny[0], field=tiny[1])
     out = rec.reconstruct(views, views, original, np.zeros((4, 32, 32), bool))
     assert out.spec == spec
-    with pytest.raises(ValueError, match="do not match"):
+    with pytest.raises(ValueError, match="edited views are"):
         small = Views(views.rgb[:, :16, :16], views.alpha[:, :16, :16], four_view_rig(size=16))
         rec.reconstruct(small, views, original, np.zeros((4, 32, 32), bool))
 

@@ -236,3 +236,21 @@ def test_embree_intersector_answers_as_trimesh_does():
     np.testing.assert_array_equal(ours[1], theirs[1])
     with pytest.raises(ValueError, match="first hits only"):
         EmbreeIntersector(mesh).intersects_id(o, d, multiple_hits=True)
+
+
+def test_ray_casting_on_threads_equals_one_thread(monkeypatch):
+    """Rays are cast in chunks on the thread pool; the hits are those of one thread, bit for bit."""
+    from preditor3d.render import cast, intersector
+
+    mesh = trimesh.creation.icosphere(subdivisions=4, radius=0.5)
+    rig = four_view_rig(0.6, 128)
+    o = np.concatenate([c.rays()[0] for c in rig])
+    d = np.concatenate([c.rays()[1] for c in rig])
+    engine = intersector(mesh)
+    monkeypatch.setenv("PREDITOR3D_THREADS", "2")
+    face2, pts2 = cast(mesh, o, d, engine)
+    monkeypatch.setenv("PREDITOR3D_THREADS", "1")
+    face1, pts1 = cast(mesh, o, d, engine)
+    assert (face1 >= 0).sum() > 1000
+    np.testing.assert_array_equal(face1, face2)
+    np.testing.assert_array_equal(pts1, pts2)

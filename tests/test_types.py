@@ -44,3 +44,48 @@ def test_views_must_match(views):
     small = render(asset_from_parts([Part("b", trimesh.creation.box())]), four_view_rig(0.8, 32))
     with pytest.raises(ValueError, match="edited views are 4 views of 32×32 pixels; the original views are 4 of 48×48"):
         views.check_matches(small)
+
+
+def _random_field(a: int = 16, seed: int = 0):
+    from preditor3d.types import Field, GridSpec
+
+    rng = np.random.default_rng(seed)
+    spec = GridSpec.unit(a)
+    return Field(spec, rng.normal(size=spec.shape).astype(np.float32),
+                 rng.random(spec.shape + (3,)).astype(np.float32), 0.5)
+
+
+def test_reads_at_voxels_equal_the_dense_arrays():
+    """``sdf_at`` / ``color_at`` of a field and of a patched field (voxels in and out of the patch) equal
+    the dense arrays at those voxels, and do not build the patched field's dense arrays."""
+    from preditor3d.types import PatchedField
+
+    base = _random_field()
+    box = (slice(3, 9), slice(0, 16), slice(5, 12))
+    rng = np.random.default_rng(1)
+    shape = tuple(sl.stop - sl.start for sl in box)
+    patched = PatchedField(base, box, rng.normal(size=shape).astype(np.float32),
+                           rng.random(shape + (3,)).astype(np.float32))
+    flat = rng.integers(0, base.sdf.size, 500)
+    for f in (base, patched):
+        got_sdf, got_col = f.sdf_at(flat), f.color_at(flat)
+        assert "sdf" not in f.__dict__ or f is base
+        np.testing.assert_array_equal(got_sdf, f.sdf.reshape(-1)[flat])
+        np.testing.assert_array_equal(got_col, f.color.reshape(-1, 3)[flat])
+
+
+def test_owned_copies_views_and_keeps_fresh_arrays():
+    from preditor3d.types import owned
+
+    base = _random_field()
+    box = (slice(2, 5), slice(2, 5), slice(2, 5))
+    view = base.sdf_in(box)
+    mine = owned(view)
+    assert mine is not view and not np.shares_memory(mine, base.sdf)
+    mine[:] = 7  # the field is untouched
+    assert not (base.sdf[box] == 7).any()
+    fresh = np.ones((3, 3))
+    assert owned(fresh) is fresh
+    ro = np.ones(3)
+    ro.setflags(write=False)
+    assert owned(ro) is not ro and owned(ro).flags.writeable

@@ -251,3 +251,34 @@ def test_coarse_field_samples_every_kth_voxel_centre():
     np.testing.assert_allclose(c.spec.centers(idx), spec.centers(2 * idx), atol=1e-12)
     small = Field(GridSpec.unit(64), np.zeros((64,) * 3, np.float32), np.zeros((64,) * 3 + (3,), np.float32), 1.0)
     assert coarse_field(small) is small
+
+
+def test_band_blocks_of_sparse_patched_and_dense_fields():
+    """Which b³ blocks hold band voxels: from a sparse field's band list, from a patched field's base plus
+    its patch, and from a dense field — each equal to the blocks of the dense band."""
+    from conftest import sphere_and_hat
+    from preditor3d.asset import asset_from_parts
+    from preditor3d.fields import from_mesh
+    from preditor3d.types import Field, GridSpec, PatchedField
+    from preditor3d.voxels import band_blocks
+
+    both, _ = sphere_and_hat()
+    spec = GridSpec.unit(32)
+    sparse = from_mesh(asset_from_parts(both), spec)
+
+    def brute(f, b):
+        band = np.abs(f.sdf) < f.trunc
+        n = spec.resolution // b
+        return band.reshape(n, b, n, b, n, b).any(axis=(1, 3, 5))
+
+    box = (slice(5, 19), slice(9, 30), slice(0, 13))
+    shape = tuple(sl.stop - sl.start for sl in box)
+    patch = np.full(shape, sparse.trunc, np.float32)
+    patch[3:5, 4:6, 2:3] = 0.0  # a speck of new surface, and the old surface in the box erased
+    patched = PatchedField(sparse, box, patch, np.ones(shape + (3,), np.float32))
+    dense = Field(spec, np.array(sparse.sdf), np.ones(spec.shape + (3,), np.float32), sparse.trunc)
+    got = {(id(f), b): band_blocks(f, b) for f in (sparse, patched, dense) for b in (2, 4)}
+    assert "sdf" not in patched.__dict__  # the patched field's map came from its base and its patch
+    for f in (sparse, patched, dense):
+        for b in (2, 4):
+            np.testing.assert_array_equal(got[id(f), b], brute(f, b))

@@ -240,6 +240,20 @@ class Field:
         """The colour over a sub-box (read only: may be a view into the field's arrays)."""
         return self.color[box]
 
+    def color_at(self, flat: np.ndarray) -> np.ndarray:
+        """The colour (K,3) at flat (C-order) voxel indices, without reading whole boxes."""
+        return self.color.reshape(-1, 3)[flat]
+
+    def sdf_at(self, flat: np.ndarray) -> np.ndarray:
+        """The signed distance (K,) at flat (C-order) voxel indices."""
+        return self.sdf.reshape(-1)[flat]
+
+
+def owned(array: np.ndarray) -> np.ndarray:
+    """``array`` itself when it is a fresh array that nothing else holds (what a box read builds), else a
+    copy: a writable private array from a read, without copying twice."""
+    return array if array.base is None and array.flags.writeable and array.flags.owndata else array.copy()
+
 
 def _overlap(outer: tuple[slice, ...], inner: tuple[slice, ...]
              ) -> tuple[tuple[slice, ...], tuple[slice, ...]] | None:
@@ -302,6 +316,28 @@ class PatchedField(Field):
         if "color" in self.__dict__:
             return self.color[box]
         return self._read(box, self.patch_color, self.base.color_in)
+
+    def color_at(self, flat: np.ndarray) -> np.ndarray:
+        if "color" in self.__dict__:
+            return self.color.reshape(-1, 3)[flat]
+        return self._at(flat, self.patch_color, self.base.color_at)
+
+    def sdf_at(self, flat: np.ndarray) -> np.ndarray:
+        if "sdf" in self.__dict__:
+            return self.sdf.reshape(-1)[flat]
+        return self._at(flat, self.patch_sdf, self.base.sdf_at)
+
+    def _at(self, flat: np.ndarray, patch: np.ndarray, base_at) -> np.ndarray:
+        flat = np.asarray(flat)
+        local = [i - sl.start for i, sl in zip(np.unravel_index(flat, self.spec.shape), self.box)]
+        inside = np.ones(len(flat), dtype=bool)
+        for i, sl in zip(local, self.box):
+            inside &= (i >= 0) & (i < sl.stop - sl.start)
+        out = np.empty((len(flat),) + patch.shape[3:], dtype=patch.dtype)
+        out[inside] = patch[tuple(i[inside] for i in local)]
+        if not inside.all():
+            out[~inside] = base_at(flat[~inside])
+        return out
 
 
 @dataclass(frozen=True)

@@ -181,10 +181,13 @@ def _grow_masks(masks: np.ndarray | None, px: int) -> np.ndarray | None:
 
 def hull_candidates(spec: GridSpec, rig: Rig, any_masks: np.ndarray | None = None,
                     all_masks: np.ndarray | None = None, within: np.ndarray | None = None,
-                    coarse: int = 4, return_projection: bool = False):
+                    coarse: int = 4, return_projection: bool = False, block_test=None):
     """Flat indices of voxels whose centre projects into ``any_masks`` in at least one view and into
     ``all_masks`` in every view whose image it falls in, optionally restricted to the bool grid ``within``
     (sorted). With ``return_projection`` also their :class:`Projection` (so callers need not project again).
+    ``block_test(bidx, blocks, b, rad_px)`` may drop more blocks of the finest level: it gets their indices
+    (M,3, in blocks of b voxels), the projection of their centres and the footprint radius in pixels
+    that bounds their voxels' pixels, and returns which to keep.
 
     Coarse-to-fine: blocks of ``4·coarse``³, ``coarse``³ and ``(coarse/2)``³ voxels are tested first
     against masks dilated by the block's projected radius, so the fine test touches only voxels that can
@@ -220,6 +223,8 @@ def hull_candidates(spec: GridSpec, rig: Rig, any_masks: np.ndarray | None = Non
         else:
             blocks = project(spec.lo + (bidx + 0.5) * bh, rig, margin=rad_px)
         keep = _test(blocks, _grow_masks(any_masks, rad_px), _grow_masks(all_masks, rad_px))
+        if block_test is not None and b == sizes[-1] and keep.any():
+            keep[keep] = block_test(bidx[keep], blocks.subset(keep), b, rad_px)
         bidx = bidx[keep]
         if len(bidx) == 0:
             return (empty, None) if return_projection else empty
@@ -269,6 +274,33 @@ def _block_any(mask: np.ndarray, b: int) -> np.ndarray:
         m = m.reshape(nb * b, nb * b, nb, b).any(axis=3)
     m = m.reshape(nb * b, nb, b, nb).any(axis=2)
     return m.reshape(nb, b, nb, nb).any(axis=1)
+
+
+def band_blocks(field: Field, b: int) -> np.ndarray:
+    """(⌈A/b⌉,)*3 bool: which b³ blocks hold a voxel of the field's band (|sdf| < trunc). From a sparse
+    field's band list when it has one; for a patched field its base's map (made once per base) with the
+    blocks that meet the patch recomputed; otherwise from the dense distance."""
+    key = ("band_blocks", b)
+    hit = field.cache.get(key)
+    if hit is not None:
+        return hit
+    a = field.spec.resolution
+    index = getattr(field, "band_index", None)
+    if index is not None:
+        index = index[np.abs(field.sdf_at(index)) < field.trunc]  # the list also holds voxels at ±trunc
+        hit = np.zeros((-(-a // b),) * 3, dtype=bool)
+        hit[tuple(i // b for i in np.unravel_index(index, field.spec.shape))] = True
+    elif isinstance(field, PatchedField) and "sdf" not in field.__dict__ and a % b == 0:
+        hit = band_blocks(field.base, b).copy()
+        lo = [sl.start // b for sl in field.box]
+        hi = [-(-sl.stop // b) for sl in field.box]
+        sub = np.abs(field.sdf_in(tuple(slice(x * b, y * b) for x, y in zip(lo, hi)))) < field.trunc
+        n = [y - x for x, y in zip(lo, hi)]
+        hit[tuple(slice(x, y) for x, y in zip(lo, hi))] = sub.reshape(n[0], b, n[1], b, n[2], b).any(axis=(1, 3, 5))
+    else:
+        hit = _block_any(np.abs(field.sdf) < field.trunc, b)
+    field.cache[key] = hit
+    return hit
 
 
 def _block_maps(within: np.ndarray, sizes: list[int]) -> dict[int, np.ndarray]:

@@ -11,9 +11,10 @@ from ..fields.grid import bounding_box, trilinear
 from ..types import Field
 
 
-def marching_cubes(field: Field, region: np.ndarray | None = None) -> trimesh.Trimesh:
+def marching_cubes(field: Field, region: np.ndarray | None = None, colors: bool = True) -> trimesh.Trimesh:
     """The zero level set of ``field`` in the unit frame with sRGB vertex colours (``visual.vertex_colors``
-    holds them as 8-bit sRGB). ``region`` restricts the surface to voxels of a bool grid."""
+    holds them as 8-bit sRGB). ``region`` restricts the surface to voxels of a bool grid; ``colors=False``
+    skips the colours (for callers that colour the surface themselves)."""
     spec, h = field.spec, field.spec.voxel_size
     # Work in the bounding box of the region (or of the band): marching cubes never leaves it.
     box = bounding_box(region if region is not None else field.band, pad=2)
@@ -44,7 +45,9 @@ def marching_cubes(field: Field, region: np.ndarray | None = None) -> trimesh.Tr
     # grows outward.
     # Colours from the box's own colour (the vertices lie at least a voxel inside it, so trilinear reads
     # stay in it): integer-shifted coordinates give the same weights as on the whole grid.
-    colors = np.clip(trilinear(field.color_in(box), spec, verts, origin=origin), 0, 1)
     mesh = trimesh.Trimesh(verts, faces, process=False)
+    if not colors:
+        return mesh
+    colors = np.clip(trilinear(field.color_in(box), spec, verts, origin=origin), 0, 1)
     mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.round(colors * 255).astype(np.uint8))
     return mesh

@@ -10,6 +10,7 @@ from PIL import Image
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from .._parallel import threads
 from ..asset import Asset, Part, vertex_colors_for_gltf
 from ..fields import bounding_box
 from ..fields.grid import dilate_local, trilinear
@@ -38,7 +39,11 @@ def changed_region(merged: Field, original: Field, margin_voxels: int = 2, tol: 
         m, o = merged.sdf_in(box), original.sdf_in(box)
         sub = np.abs(m - o) > tol
         band = (np.abs(m) < merged.trunc) | (np.abs(o) < original.trunc)
-        sub |= band & (np.abs(merged.color_in(box) - original.color_in(box)).max(axis=-1) > 1.0 / 255.0)
+        # Colour changes count on the band only: compare colours there, not over the whole box.
+        local = np.flatnonzero(band)
+        flat = np.ravel_multi_index(tuple(i + sl.start for i, sl in zip(np.unravel_index(local, band.shape), box)),
+                                    spec.shape)
+        sub.ravel()[local[np.abs(merged.color_at(flat) - original.color_at(flat)).max(axis=-1) > 1.0 / 255.0]] = True
         diff[box] = sub
     grown = bounding_box(diff, pad=margin_voxels) if margin_voxels > 0 else None
     if grown is not None:
@@ -242,7 +247,7 @@ def _patch(asset: Asset, merged: Field, region: Mask3D, g, kept: Cut, input_vert
 
     spec, h = merged.spec, merged.spec.voxel_size
     mc_region = dilate_local(region.data, 3)
-    mc = marching_cubes(merged, mc_region)
+    mc = marching_cubes(merged, mc_region, colors=False)  # coloured below, once the patch is final
     if not len(mc.faces):
         return None
     inside = faces_in(Mask3D(spec, mc_region), face_centroids(mc.vertices, mc.faces))
@@ -326,7 +331,8 @@ def _patch(asset: Asset, merged: Field, region: Mask3D, g, kept: Cut, input_vert
     in_frame = np.concatenate([asset.frame.from_unit(pv), kept_input[copy_ids]]) if len(copy_ids) else \
         asset.frame.from_unit(pv)
     dominant = np.concatenate([np.arange(len(asset.vertices)), kept.dominant()])
-    source = np.concatenate([cKDTree(asset.vertices).query(pv)[1], dominant[copy_ids]]).astype(np.int64)
+    source = np.concatenate([cKDTree(asset.vertices).query(pv, workers=threads())[1],
+                             dominant[copy_ids]]).astype(np.int64)
     seam = np.concatenate([np.zeros(n_own, bool), np.ones(len(copy_ids), bool)])
     seam_part = np.concatenate([np.full(n_own, -1), kept_part[copy_ids]]) if len(copy_ids) else np.full(n_own, -1)
     seam_local = np.concatenate([np.full(n_own, -1), kept_local[copy_ids]]) if len(copy_ids) else np.full(n_own, -1)

@@ -90,6 +90,17 @@ class SparseColorField(Field):
         color.reshape(-1, 3)[self.band_index] = self.band_color
         return color
 
+    def color_at(self, flat: np.ndarray) -> np.ndarray:
+        if "color" in self.__dict__:
+            return self.color.reshape(-1, 3)[flat]
+        flat = np.asarray(flat)
+        out = np.ones((len(flat), 3), dtype=np.float32)
+        if len(self.band_index):
+            pos = np.minimum(np.searchsorted(self.band_index, flat), len(self.band_index) - 1)
+            hit = self.band_index[pos] == flat
+            out[hit] = self.band_color[pos[hit]]
+        return out
+
     def color_in(self, box: tuple[slice, slice, slice]) -> np.ndarray:
         if "color" in self.__dict__:
             return self.color[box]

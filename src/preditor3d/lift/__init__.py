@@ -18,8 +18,8 @@ from scipy import ndimage
 
 from ..cameras import Rig
 from ..types import Field, Mask3D, Regions2D
-from ..voxels import (depth_voxel, edited_box, field_depth, hull_candidates, project_voxels, visibility,
-                      within_band)
+from ..voxels import (band_blocks, depth_voxel, edited_box, field_depth, hull_candidates, project_voxels,
+                      visibility, within_band)
 
 #: Depth tolerance for "this view sees this voxel", in voxels.
 VISIBILITY_TOL_VOXELS = 2.0
@@ -51,22 +51,67 @@ def lift_region(field: Field, regions: np.ndarray, rig: Rig, depth: np.ndarray |
     if not regions.any():
         return Mask3D(spec, out)
     regions = _grow(regions)
-    cand, proj = hull_candidates(spec, rig, any_masks=regions, within=within_band(field),
-                                 return_projection=True)
-    if len(cand) == 0:
-        return Mask3D(spec, out)
     if depth is None:
         depth = field_depth(field, rig)
+    tol = tol_voxels * depth_voxel(spec)
+    hidden = _HiddenBlocks(field, regions, depth, tol)
+    cand, proj = hull_candidates(spec, rig, any_masks=regions, within=within_band(field),
+                                 return_projection=True, block_test=hidden)
+    hidden.write(out)
+    if len(cand) == 0:
+        return Mask3D(spec, out)
     inmask = proj.lookup(regions, fill=False)
     # One tolerance for M_i and M_e alike (the edited field's depth is only as fine as field_depth's grid),
     # so the two masks agree wherever the two fields agree.
-    visible, _ = visibility(proj, depth, tol_voxels * depth_voxel(spec))
+    visible, _ = visibility(proj, depth, tol)
     seen = visible.any(axis=0)
     agree = (inmask | ~visible).all(axis=0)
     hull = (inmask | ~proj.inside).all(axis=0) & proj.inside.any(axis=0)
     member = np.where(seen, agree, hull)
     out.ravel()[cand[member]] = True
     return Mask3D(spec, out)
+
+
+class _HiddenBlocks:
+    """A ``block_test`` for :func:`~preditor3d.voxels.hull_candidates` that takes whole blocks without a
+    voxel-by-voxel test: solid blocks off the band that no view can see (behind the depth map by more
+    than the tolerance all over their footprint) and whose footprint lies in the region mask wherever it
+    is on the image, wholly on the image in some view. Every voxel of such a block is in the region by
+    the hull rule; :meth:`write` sets them."""
+
+    def __init__(self, field: Field, regions: np.ndarray, depth: np.ndarray, tol: float) -> None:
+        self.field, self.regions, self.depth, self.tol = field, regions, depth, tol
+        self.taken: list[np.ndarray] = []
+        self.b = 0
+
+    def __call__(self, bidx: np.ndarray, blocks, b: int, rad_px: int) -> np.ndarray:
+        field, spec = self.field, self.field.spec
+        if spec.resolution % b:  # partial blocks at the border: test every voxel
+            return np.ones(len(bidx), dtype=bool)
+        self.b = b
+        size = (1, 2 * rad_px + 1, 2 * rad_px + 1)
+        solid = ~band_blocks(field, b)[tuple(bidx.T)] & (field.sdf_at(np.ravel_multi_index(tuple((bidx * b).T), spec.shape)) < 0)
+        in_mask = blocks.lookup(ndimage.minimum_filter(self.regions.view(np.uint8), size=size, mode="constant",
+                                                       cval=1), fill=np.uint8(1)).astype(bool)
+        d_max = blocks.lookup(ndimage.maximum_filter(self.depth, size=size, mode="constant", cval=-np.inf),
+                              fill=-np.inf)
+        on = blocks.inside
+        hidden = (~on | (blocks.depth - np.sqrt(3) / 2 * b * spec.voxel_size > d_max + self.tol)).all(axis=0)
+        h, w = self.regions.shape[1:]
+        pix = blocks.pixel(h, w) % (h * w)
+        row, col = pix // w, pix % w
+        whole = on & (row >= rad_px) & (row < h - rad_px) & (col >= rad_px) & (col < w - rad_px)
+        take = solid & hidden & (in_mask | ~on).all(axis=0) & whole.any(axis=0)
+        self.taken.append(bidx[take])
+        return ~take
+
+    def write(self, out: np.ndarray) -> None:
+        """Set the voxels of the blocks taken whole in ``out`` (A³ bool)."""
+        taken = np.concatenate(self.taken) if self.taken else np.zeros((0, 3), np.int64)
+        if len(taken):
+            b, a = self.b, out.shape[0]
+            view = out.reshape(a // b, b, a // b, b, a // b, b)
+            view[taken[:, 0], :, taken[:, 1], :, taken[:, 2], :] = True
 
 
 def _grow(regions: np.ndarray, px: int = GROW_PX) -> np.ndarray:

@@ -7,7 +7,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..fields import bounding_box, dilate_local
-from ..types import Field, Mask3D, PatchedField
+from ..types import Field, Mask3D, PatchedField, owned
 from .config import MergeConfig
 
 
@@ -37,13 +37,13 @@ def merge(original: Field, edited: Field, m_i: Mask3D, m_e: Mask3D, config: Merg
     # Every line of Alg. 1 touches only voxels in the masks' bounding box (grown by d): work there. The
     # result is the original plus that box (no A³ copies).
     mi, me = m_i.data[box], m_e.data[box]
-    s, c = np.array(original.sdf_in(box), copy=True), np.array(original.color_in(box), copy=True)
+    s, c = owned(original.sdf_in(box)), owned(original.color_in(box))
     es, ec = edited.sdf_in(box), edited.color_in(box)
     # 1: V_i[M_i] ← ∅ (empty space; colour is irrelevant there)
     s[mi] = original.trunc
     # 2: V_i[M_e] ← V_e[M_e]
-    s[me] = es[me]
-    c[me] = ec[me]
+    np.copyto(s, es, where=me)
+    np.copyto(c, ec, where=me[..., None])
     if grow > 0 and me.any():
         # 3–4: N ← dilate(M_e, d); K ← M_e ⊕ N
         k = me ^ n_full[box]

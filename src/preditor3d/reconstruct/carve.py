@@ -26,8 +26,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from ..types import Field, GridSpec, PatchedField, Views
-from ..voxels import Projection, depth_voxel, field_depth, hull_candidates, mark_edited, project, visibility
+from .._parallel import threads
+from ..types import Field, GridSpec, PatchedField, UserMasks, Views, owned
+from ..voxels import (Projection, band_blocks, depth_voxel, field_depth, hull_candidates, mark_edited, project,
+                      project_voxels, visibility)
 
 
 @dataclass
@@ -43,25 +45,24 @@ class CarveReconstructor:
 
     def reconstruct(self, edited: Views, original_views: Views, original: Field, user_masks: np.ndarray) -> Field:
         rig = original_views.rig
-        if edited.alpha.shape != original_views.alpha.shape:
-            raise ValueError(f"edited views {edited.alpha.shape} do not match the original views "
-                             f"{original_views.alpha.shape}")
-        masks = np.asarray(user_masks, dtype=bool)
-        if masks.shape != edited.alpha.shape:
-            raise ValueError(f"user masks must be {edited.alpha.shape}, got {masks.shape}")
+        # The run checked both where it started (a no-op then); direct callers get the same messages.
+        original_views.check_matches(edited)
+        masks = np.asarray(UserMasks.of(user_masks, original_views, allow_empty=True))
         spec, h = original.spec, original.spec.voxel_size
         tol = self.tol_voxels * h
         depth_o = original_views.depth if original_views.depth is not None else field_depth(original, rig)
 
-        # --- the touch region T -------------------------------------------------------------------
-        cand, proj = touch_region(edited, original_views, original, masks, depth_o, tol)
+        # --- the touch region T, where a rule or the recolouring can act ---------------------------
+        changed_px = (np.abs(edited.rgb - original_views.rgb).max(axis=-1) > self.color_threshold) | (
+            edited.silhouette != original_views.silhouette)
+        grown_px = edited.silhouette & ~original_views.silhouette  # new silhouette
+        inert = inert_test(original, edited.silhouette, changed_px, grown_px, depth_o, tol)
+        cand, proj = touch_region(edited, original_views, original, masks, depth_o, tol, block_test=inert)
         if len(cand) == 0:
             return original
 
         # --- carving rules 1–3 --------------------------------------------------------------------
         cover = proj.lookup(edited.silhouette, fill=True)  # off-image views do not carve
-        changed_px = (np.abs(edited.rgb - original_views.rgb).max(axis=-1) > self.color_threshold) | (
-            edited.silhouette != original_views.silhouette)
         changed = proj.lookup(changed_px, fill=True)
         d_o = proj.lookup(depth_o, fill=np.inf)
         in_front = proj.inside & (proj.depth < d_o - tol)
@@ -70,7 +71,7 @@ class CarveReconstructor:
         new_seen = (in_front & changed).any(axis=0)  # rule 3's evidence
         # ...and new content must show as new silhouette in some view: a changed colour inside the
         # original silhouette everywhere is a recolour, not matter in front (else concavities would fill).
-        grown = proj.lookup(edited.silhouette & ~original_views.silhouette, fill=False).any(axis=0)
+        grown = proj.lookup(grown_px, fill=False).any(axis=0)
         occ_o = original.sdf.ravel()[cand] < 0
         # (cover.all excludes rule 1 for new voxels.)
         occ_e = np.where(occ_o, ~(empty_bg | empty_ray), cover.all(axis=0) & ~empty_ray & new_seen & grown)
@@ -80,9 +81,16 @@ class CarveReconstructor:
         # Everything written lies in the box of T and of the re-distanced zone; one voxel more holds the
         # neighbours the colour's gradient reads. Field_e is Field_i plus that box (no A³ copies).
         box = bounding_box_of(spec, cand, None if zone_box is None else (zone_box, None), pad=1)
-        sdf = np.array(original.sdf_in(box), copy=True)
-        zone = self._resample_sdf(sdf, box, original, cand, occ_e, flip, zone_box) if len(flip) else None
-        result = PatchedField(original, box, sdf, np.array(original.color_in(box), copy=True))
+        sdf = owned(original.sdf_in(box))
+        zone = self._resample_sdf(sdf, box, original, flip, zone_box) if len(flip) else None
+        if zone is not None:
+            # Re-distanced voxels of T in blocks skipped as inert may now lie on the surface: colour them too.
+            extra = _zone_voxels(spec, zone)
+            extra = extra[cand[np.minimum(np.searchsorted(cand, extra), len(cand) - 1)] != extra]
+            extra = extra[in_touch(spec, rig, extra, masks, original_views.silhouette | edited.silhouette,
+                                   depth_o, tol)]
+            cand = np.insert(cand, np.searchsorted(cand, extra), extra)  # sorted, disjoint
+        result = PatchedField(original, box, sdf, owned(original.color_in(box)))
         self._recolor(result, original, edited, cand, tol, zone)
         return mark_edited(result, original, box)
 
@@ -96,30 +104,39 @@ class CarveReconstructor:
         return tuple(slice(a, b) for a, b in zip(lo, hi))
 
     def _resample_sdf(self, patch: np.ndarray, patch_box: tuple[slice, slice, slice], original: Field,
-                      cand: np.ndarray, occ_e: np.ndarray, flip: np.ndarray, box: tuple[slice, slice, slice]
+                      flip: np.ndarray, box: tuple[slice, slice, slice]
                       ) -> tuple[tuple[slice, slice, slice], np.ndarray]:
-        """Signed distance from the new occupancy, written (into ``patch``, the sdf over ``patch_box``)
-        where it can differ from the original; returns that zone as (box, bool array over the box)."""
+        """Signed distance from the new occupancy (the original's with the ``flip`` voxels toggled),
+        written (into ``patch``, the sdf over ``patch_box``) where it can differ from the original; returns
+        that zone as (``box``, bool array over it).
+
+        The distance transform runs per cluster of flips, in the cluster's box grown by twice the zone's
+        reach: scattered flips (collateral damage far apart) cost a few small boxes, not their common
+        bounding box."""
         spec, h, trunc = original.spec, original.spec.voxel_size, original.trunc
         r = int(np.ceil(trunc / h)) + 2
         idx = np.stack(np.unravel_index(flip, spec.shape), axis=1)
         lo = np.array([sl.start for sl in box])
-        hi = np.array([sl.stop for sl in box])
-        occ = original.sdf[box] < 0
-        cidx = np.stack(np.unravel_index(cand, spec.shape), axis=1) - lo
-        inb = np.all((cidx >= 0) & (cidx < (hi - lo)), axis=1)
-        occ[tuple(cidx[inb].T)] = occ_e[inb]
-        d_out = ndimage.distance_transform_edt(~occ)
-        d_in = ndimage.distance_transform_edt(occ)
-        local = np.where(occ, -(d_in - 0.5), d_out - 0.5) * h
-        if self.smooth > 0:
-            local = ndimage.gaussian_filter(local, self.smooth)
-        zone = np.zeros(occ.shape, dtype=bool)
-        fidx = idx - lo
-        zone[tuple(fidx.T)] = True
-        zone = ndimage.binary_dilation(zone, iterations=r)
-        sub = patch[tuple(slice(sl.start - p.start, sl.stop - p.start) for sl, p in zip(box, patch_box))]
-        sub[zone] = np.clip(local[zone], -trunc, trunc).astype(np.float32)
+        zone = np.zeros(tuple(sl.stop - sl.start for sl in box), dtype=bool)
+        for group in _clusters(idx, 2 * r):  # a handful of clusters, not voxels
+            g_lo = np.maximum(idx[group].min(axis=0) - 2 * r, 0)
+            g_hi = np.minimum(idx[group].max(axis=0) + 2 * r + 1, spec.resolution)
+            g_box = tuple(slice(int(a), int(b)) for a, b in zip(g_lo, g_hi))
+            occ = original.sdf[g_box] < 0
+            local_idx = idx - g_lo
+            inb = np.all((local_idx >= 0) & (local_idx < g_hi - g_lo), axis=1)
+            occ[tuple(local_idx[inb].T)] ^= True  # every flip in the box, this cluster's or not
+            d_out = ndimage.distance_transform_edt(~occ)
+            d_in = ndimage.distance_transform_edt(occ)
+            local = np.where(occ, -(d_in - 0.5), d_out - 0.5) * h
+            if self.smooth > 0:
+                local = ndimage.gaussian_filter(local, self.smooth)
+            g_zone = np.zeros(occ.shape, dtype=bool)
+            g_zone[tuple(local_idx[group].T)] = True
+            g_zone = ndimage.binary_dilation(g_zone, iterations=r)
+            sub = patch[tuple(slice(sl.start - p.start, sl.stop - p.start) for sl, p in zip(g_box, patch_box))]
+            sub[g_zone] = np.clip(local[g_zone], -trunc, trunc).astype(np.float32)
+            zone[tuple(slice(a - o, b - o) for a, b, o in zip(g_lo, g_hi, lo))] |= g_zone
         return box, zone
 
     def _recolor(self, field: PatchedField, original: Field, edited: Views, cand: np.ndarray, tol: float,
@@ -165,25 +182,95 @@ class CarveReconstructor:
             from scipy.spatial import cKDTree
 
             src = vox[seen]
-            _, nn = cKDTree(spec.flat_centers(src)).query(spec.flat_centers(unseen))
+            _, nn = cKDTree(spec.flat_centers(src)).query(spec.flat_centers(unseen), workers=threads())
             patch[at(unseen)] = patch[at(src[nn])]
 
 
 def touch_region(edited: Views, original_views: Views, original: Field, masks: np.ndarray, depth_o: np.ndarray,
-                 tol: float) -> tuple[np.ndarray, Projection | None]:
+                 tol: float, block_test=None) -> tuple[np.ndarray, Projection | None]:
     """The touch region T: flat indices of the voxels in some view's user mask that in every view fall in
     the mask or lie hidden behind the original surface, and their projection. Candidates come from the
     hull of the masks and both silhouettes (a voxel can only hide behind the original object, and new
-    content lies on the edited one)."""
+    content lies on the edited one). ``block_test`` drops more blocks (:func:`hull_candidates`)."""
     cand, proj = hull_candidates(original.spec, original_views.rig, any_masks=masks,
                                  all_masks=masks | original_views.silhouette | edited.silhouette,
-                                 return_projection=True)
+                                 return_projection=True, block_test=block_test)
     if len(cand) == 0:
         return cand, None
-    inmask = proj.lookup(masks, fill=False)
-    _, occluded = visibility(proj, depth_o, tol)
-    touch = (inmask | occluded | ~proj.inside).all(axis=0)
+    touch = _touches(proj, masks, depth_o, tol)
+    if touch.all():
+        return cand, proj
     return cand[touch], proj.subset(touch)
+
+
+def _touches(proj: Projection, masks: np.ndarray, depth_o: np.ndarray, tol: float) -> np.ndarray:
+    """T's condition on top of the hull: in every view in the mask, hidden behind the original surface, or
+    off the image."""
+    ok = proj.lookup(masks, fill=False)
+    d_o = proj.lookup(depth_o, fill=np.inf)
+    ok |= proj.depth > d_o + tol  # occluded
+    ok |= ~proj.inside
+    return ok.all(axis=0)
+
+
+def in_touch(spec: GridSpec, rig, flat: np.ndarray, masks: np.ndarray, silhouettes: np.ndarray,
+             depth_o: np.ndarray, tol: float) -> np.ndarray:
+    """Whether each voxel (flat indices) is in T (:func:`touch_region`'s test for given voxels);
+    ``silhouettes`` is the union of both views' silhouettes."""
+    if len(flat) == 0:
+        return np.zeros(0, dtype=bool)
+    proj = project_voxels(spec, flat, rig)
+    inmask = proj.lookup(masks, fill=False)
+    hull = proj.inside.any(axis=0) & inmask.any(axis=0)
+    hull &= (proj.lookup(masks | silhouettes, fill=False) | ~proj.inside).all(axis=0)
+    return hull & _touches(proj, masks, depth_o, tol)
+
+
+def inert_test(original: Field, silhouette_e: np.ndarray, changed_px: np.ndarray, grown_px: np.ndarray,
+               depth_o: np.ndarray, tol: float):
+    """A ``block_test`` for :func:`~preditor3d.voxels.hull_candidates` that keeps the blocks a carving rule
+    or the recolouring may change and drops the inert ones.
+
+    A block is inert when none of its voxels lies in the original's band (|sdf| < trunc: then all share
+    one side of the surface and none is recoloured) and, bounding every voxel's pixel by the block's
+    footprint and its depth by the block's extent in each view: a solid block sees no background of the
+    edited views (rule 1) and is never in front of the original surface at an unchanged pixel (rule 2);
+    an empty block sees no new silhouette, or is never in front of the original surface at a changed
+    pixel (rule 3). Conservative: an inert voxel would pass the rules unchanged."""
+    spec = original.spec
+    filtered: dict[int, tuple[np.ndarray, ...]] = {}
+
+    def footprints(rad_px: int) -> tuple[np.ndarray, ...]:  # per-pixel min / max over each footprint
+        hit = filtered.get(rad_px)
+        if hit is None:
+            size = (1, 2 * rad_px + 1, 2 * rad_px + 1)
+            lo = lambda m: ndimage.minimum_filter(m.view(np.uint8), size=size, mode="constant", cval=1)
+            hi = lambda m: ndimage.maximum_filter(m.view(np.uint8), size=size, mode="constant", cval=0)
+            hit = filtered[rad_px] = (lo(silhouette_e), lo(changed_px), hi(changed_px), hi(grown_px),
+                                      ndimage.maximum_filter(depth_o, size=size, mode="constant", cval=-np.inf))
+        return hit
+
+    def test(bidx: np.ndarray, blocks: Projection, b: int, rad_px: int) -> np.ndarray:
+        band = band_blocks(original, b)[tuple(bidx.T)]
+        solid = original.sdf_at(np.ravel_multi_index(tuple((bidx * b).T), spec.shape)) < 0  # the side of a block off the band (its first voxel's)
+        cover_all, changed_all, changed_any, grown_any, d_max = (
+            blocks.lookup(img, fill=img.dtype.type(0)) for img in footprints(rad_px))
+        z_min = blocks.depth - np.sqrt(3) / 2 * b * spec.voxel_size
+        on = blocks.inside
+        never_front = ~on | (z_min >= d_max - tol)
+        solid_inert = (~on | (cover_all.astype(bool) & (changed_all.astype(bool) | never_front))).all(axis=0)
+        empty_inert = ~(on & grown_any.astype(bool)).any(axis=0) | (~on | ~changed_any.astype(bool)
+                                                                     | never_front).all(axis=0)
+        return band | ~np.where(solid, solid_inert, empty_inert)
+
+    return test
+
+
+def _zone_voxels(spec: GridSpec, zone: tuple[tuple[slice, slice, slice], np.ndarray]) -> np.ndarray:
+    """Flat grid indices of a zone's voxels (sorted)."""
+    box, mask = zone
+    local = np.unravel_index(np.flatnonzero(mask), mask.shape)
+    return np.ravel_multi_index(tuple(i + sl.start for i, sl in zip(local, box)), spec.shape)
 
 
 def _gradient_at(sdf: np.ndarray, flat: np.ndarray) -> np.ndarray:
@@ -197,6 +284,21 @@ def _gradient_at(sdf: np.ndarray, flat: np.ndarray) -> np.ndarray:
         dn[:, axis] = np.maximum(dn[:, axis] - 1, 0)
         grad[:, axis] = sdf[tuple(up.T)] - sdf[tuple(dn.T)]
     return grad
+
+
+def _clusters(idx: np.ndarray, size: int) -> list[np.ndarray]:
+    """Rows of ``idx`` (N,3 voxel indices) grouped into clusters: voxels in touching blocks of ``size``
+    voxels share a cluster, so voxels of different clusters lie more than ``size`` voxels apart along
+    some axis."""
+    blk = idx // size
+    blk -= blk.min(axis=0)
+    grid = np.zeros(tuple(blk.max(axis=0) + 1), dtype=bool)
+    grid[tuple(blk.T)] = True
+    cube = np.ones((3, 3, 3), dtype=bool)
+    labels, _ = ndimage.label(grid, cube)
+    lab = labels[tuple(blk.T)]
+    order = np.argsort(lab, kind="stable")
+    return np.split(order, np.flatnonzero(np.diff(lab[order])) + 1)
 
 
 def _in_zone(spec: GridSpec, flat: np.ndarray, zone: tuple[tuple[slice, slice, slice], np.ndarray] | None

@@ -30,6 +30,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from .._parallel import threads
 from ..types import Field, GridSpec, PatchedField, Views
 from ..voxels import depth_voxel, field_depth, project
 
@@ -103,7 +104,7 @@ def paint_surface(field: PatchedField, original: Field, views: Views, voxels: np
         if len(unseen):
             src = vox[seen]
             k = min(config.neighbours, len(src))
-            d, nn = cKDTree(spec.flat_centers(src)).query(spec.flat_centers(unseen), k=k)
+            d, nn = cKDTree(spec.flat_centers(src)).query(spec.flat_centers(unseen), k=k, workers=threads())
             d, nn = d.reshape(len(unseen), k), nn.reshape(len(unseen), k)
             w = 1.0 / np.maximum(d, 1e-9)
             col = np.einsum("pk,pkc->pc", w, out[nn]) / w.sum(axis=1, keepdims=True)

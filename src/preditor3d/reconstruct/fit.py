@@ -44,7 +44,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..fields.grid import bounding_box
-from ..types import Field, GridSpec, PatchedField, Views
+from ..types import Field, GridSpec, PatchedField, Views, owned
 from ..voxels import (
     edited_box,
     field_depth,
@@ -119,8 +119,8 @@ class FitReconstructor:
         flip = occ != occ_o
         # Field_e = Field_i plus a box holding T, the re-distanced zone and one voxel for gradients.
         out_box = _union_box(spec, [box] + ([_box_of(cand, spec)] if len(cand) else []), pad=1)
-        sdf = np.array(original.sdf_in(out_box), copy=True)
-        color = np.array(original.color_in(out_box), copy=True)
+        sdf = owned(original.sdf_in(out_box))
+        color = owned(original.color_in(out_box))
         zone = None
         if flip.any():
             zone = self._redistance(sdf, out_box, original, occ, occ_o, box)

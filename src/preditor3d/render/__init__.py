@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
+from .._parallel import for_chunks
 from ..asset import Asset
 from ..cameras import Rig
 from ..types import Views
@@ -48,7 +49,13 @@ class EmbreeIntersector:
         if multiple_hits or return_locations:
             raise ValueError("EmbreeIntersector answers first hits only (multiple_hits=False, return_locations=False)")
         o = ((np.asarray(origins, dtype=np.float64) - self.origin) * self.scale).astype(np.float32)
-        tri = np.asarray(self.scene.run(o, np.asarray(directions).astype(np.float32)), dtype=np.int64)
+        d = np.asarray(directions).astype(np.float32)
+        tri = np.empty(len(o), dtype=np.int64)
+
+        def run(sl: slice) -> None:  # Embree releases the GIL: chunks of rays run on every core
+            tri[sl] = self.scene.run(o[sl], d[sl])
+
+        for_chunks(len(o), run, step=1 << 15)
         ray = np.flatnonzero(tri >= 0)
         return tri[ray], ray
 

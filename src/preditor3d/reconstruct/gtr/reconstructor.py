@@ -281,7 +281,5 @@ class GTRReconstructor:
 
     def reconstruct(self, edited: Views, original_views: Views, original: Field, user_masks: np.ndarray) -> GTRField:
         """The protocol's call: GTR on the edited views, on the original field's grid."""
-        if edited.alpha.shape != original_views.alpha.shape:
-            raise ValueError(f"edited views {edited.alpha.shape} do not match the original views "
-                             f"{original_views.alpha.shape}")
+        original_views.check_matches(edited)
         return self.reconstruct_views(edited, original.spec)
