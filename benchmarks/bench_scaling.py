@@ -135,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     print("| --- | --- |" + " --- |" * (len(stages) + 4))
     for r in rows:
         s = r["seconds"]
-        check = r["faces"] >= 2_000_000
+        check = r["faces"] >= 2_000_000 - 2  # the 2M mesh (subdivision hits the count to within 2 faces)
         verdict = ("PASS" if s["render"] <= TARGET_RENDER_S else "MISS") if check else ""
         print(f"| {r['faces']} | {r['resolution']} | " + " | ".join(f"{s.get(k, 0):.2f}" for k in stages)
               + f" | {sum(s[k] for k in merge_stages):.2f} | {r['rss_mb']:.0f} | "

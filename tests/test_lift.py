@@ -189,8 +189,8 @@ def test_lift_is_one_step_visibility_plus_geometric_evidence(scene):
 
 
 def test_blocks_taken_whole_give_the_voxel_by_voxel_mask(monkeypatch):
-    """Solid blocks no view can see, wholly in the region's hull, are taken without testing their voxels:
-    the mask equals the voxel-by-voxel one, and blocks are taken (a big hidden interior)."""
+    """Solid blocks no view can see are decided whole (taken when wholly in the region's hull, dropped when
+    a view shows their footprint off the region): the mask equals the voxel-by-voxel one."""
     import trimesh
 
     import preditor3d.lift as lift_mod
@@ -203,16 +203,23 @@ def test_blocks_taken_whole_give_the_voxel_by_voxel_mask(monkeypatch):
     field = from_mesh(ball, spec)
     regions = views.silhouette.copy()
     regions[:, :, :50] = False  # part of the ball in each view
-    taken = []
-    real_write = lift_mod._HiddenBlocks.write
+    taken, decided = [], []
+    real_write, real_call = lift_mod._HiddenBlocks.write, lift_mod._HiddenBlocks.__call__
 
     def write(self, out):
         taken.extend(self.taken)
         real_write(self, out)
 
+    def call(self, bidx, *a):
+        keep = real_call(self, bidx, *a)
+        decided.append(int((~keep).sum()))
+        return keep
+
     monkeypatch.setattr(lift_mod._HiddenBlocks, "write", write)
+    monkeypatch.setattr(lift_mod._HiddenBlocks, "__call__", call)
     fast = lift_region(field, regions, rig, depth=views.depth)
-    assert sum(len(t) for t in taken) > 0
+    n_taken = sum(len(t) for t in taken)
+    assert n_taken > 0 and sum(decided) > n_taken  # blocks taken whole, and blocks dropped whole
     monkeypatch.setattr(lift_mod._HiddenBlocks, "__call__", lambda self, bidx, *a: np.ones(len(bidx), bool))
     full = lift_region(field, regions, rig, depth=views.depth)
     np.testing.assert_array_equal(fast.data, full.data)

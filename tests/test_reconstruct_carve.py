@@ -242,3 +242,15 @@ def test_redistancing_per_cluster_equals_one_box(scene):
     np.testing.assert_array_equal(zone, ndimage.binary_dilation(seed, iterations=r))
     np.testing.assert_allclose(patch[zone], np.clip(local[zone], -orig.trunc, orig.trunc), atol=1e-6)
     np.testing.assert_array_equal(patch[~zone], orig.sdf[box][~zone])
+
+
+def test_paint_choices(scene):
+    """``none`` keeps the original's colours everywhere (the geometry is still carved); a bad choice is a
+    one-line error."""
+    s = scene
+    bare = CarveReconstructor(paint="none").reconstruct(s["views_body"], s["views_hat"], s["field_hat"], s["masks"])
+    full = CarveReconstructor().reconstruct(s["views_body"], s["views_hat"], s["field_hat"], s["masks"])
+    np.testing.assert_array_equal(bare.sdf, full.sdf)
+    np.testing.assert_array_equal(bare.color, s["field_hat"].color)
+    with pytest.raises(ValueError, match="paint must be"):
+        CarveReconstructor(paint="rainbow")

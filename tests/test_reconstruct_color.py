@@ -41,17 +41,6 @@ def spider(gap: float = 0.025) -> tuple[list[Part], Part]:
             Part("cylinder", coloured(cyl, (30, 60, 230))))
 
 
-class PaintedCarve(CarveReconstructor):
-    """Carving with its colour step replaced by :func:`paint_surface` (the change proposed for carve.py)."""
-
-    def reconstruct(self, edited, original_views, original, user_masks):
-        self._views_o = original_views
-        return super().reconstruct(edited, original_views, original, user_masks)
-
-    def _recolor(self, field, original, edited, cand, tol, zone):
-        paint_surface(field, original, edited, cand, changed=zone, original_views=self._views_o)
-
-
 @pytest.fixture(scope="module")
 def spider_scene():
     parts, cyl = spider()
@@ -82,8 +71,8 @@ def test_no_spill_onto_the_legs_behind_the_cylinder(spider_scene):
     s = spider_scene
     args = (s["views_e"], s["views_o"], s["field_o"], s["masks"])
     before = _spilled(s, CarveReconstructor().reconstruct(*args))
-    after = _spilled(s, PaintedCarve().reconstruct(*args))
-    assert before > 100  # carving's own colour step paints the legs blue
+    after = _spilled(s, CarveReconstructor(paint="views").reconstruct(*args))  # from the views that see
+    assert before > 100  # the one-best-view rule paints the legs blue
     assert after <= 0.3 * before
 
 

@@ -73,11 +73,12 @@ def lift_region(field: Field, regions: np.ndarray, rig: Rig, depth: np.ndarray |
 
 
 class _HiddenBlocks:
-    """A ``block_test`` for :func:`~preditor3d.voxels.hull_candidates` that takes whole blocks without a
-    voxel-by-voxel test: solid blocks off the band that no view can see (behind the depth map by more
-    than the tolerance all over their footprint) and whose footprint lies in the region mask wherever it
-    is on the image, wholly on the image in some view. Every voxel of such a block is in the region by
-    the hull rule; :meth:`write` sets them."""
+    """A ``block_test`` for :func:`~preditor3d.voxels.hull_candidates` that decides whole blocks without a
+    voxel-by-voxel test. It looks at solid blocks off the band that no view can see (behind the depth
+    map by more than the tolerance all over their footprint), whose voxels the hull rule decides: such a
+    block is taken when its footprint lies in the region mask wherever it is on the image, wholly on the
+    image in some view (:meth:`write` sets its voxels), and dropped when some view holds its footprint
+    wholly on the image with no region pixel in it (the tube behind a region seen in one view only)."""
 
     def __init__(self, field: Field, regions: np.ndarray, depth: np.ndarray, tol: float) -> None:
         self.field, self.regions, self.depth, self.tol = field, regions, depth, tol
@@ -93,6 +94,8 @@ class _HiddenBlocks:
         solid = ~band_blocks(field, b)[tuple(bidx.T)] & (field.sdf_at(np.ravel_multi_index(tuple((bidx * b).T), spec.shape)) < 0)
         in_mask = blocks.lookup(ndimage.minimum_filter(self.regions.view(np.uint8), size=size, mode="constant",
                                                        cval=1), fill=np.uint8(1)).astype(bool)
+        any_mask = blocks.lookup(ndimage.maximum_filter(self.regions.view(np.uint8), size=size, mode="constant",
+                                                        cval=0), fill=np.uint8(0)).astype(bool)
         d_max = blocks.lookup(ndimage.maximum_filter(self.depth, size=size, mode="constant", cval=-np.inf),
                               fill=-np.inf)
         on = blocks.inside
@@ -102,8 +105,9 @@ class _HiddenBlocks:
         row, col = pix // w, pix % w
         whole = on & (row >= rad_px) & (row < h - rad_px) & (col >= rad_px) & (col < w - rad_px)
         take = solid & hidden & (in_mask | ~on).all(axis=0) & whole.any(axis=0)
+        drop = solid & hidden & (whole & ~any_mask).any(axis=0)
         self.taken.append(bidx[take])
-        return ~take
+        return ~(take | drop)
 
     def write(self, out: np.ndarray) -> None:
         """Set the voxels of the blocks taken whole in ``out`` (A³ bool)."""

@@ -16,12 +16,14 @@ occupancy as the prior:
 
 The signed distance in the changed part comes from a Euclidean distance transform of the new occupancy
 (lightly smoothed); colours of the surface voxels in T come from the edited view that sees them most
-squarely, and spread to unseen surface voxels from the nearest seen one.
+squarely (or, with ``paint="views"``, from every view that really sees them, :func:`~.color.paint_surface`),
+and spread to unseen surface voxels from the nearest seen one.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from scipy import ndimage
@@ -30,6 +32,7 @@ from .._parallel import threads
 from ..types import Field, GridSpec, PatchedField, UserMasks, Views, owned
 from ..voxels import (Projection, band_blocks, depth_voxel, field_depth, hull_candidates, mark_edited, project,
                       project_voxels, visibility)
+from .color import ColorConfig, paint_surface
 
 
 @dataclass
@@ -42,6 +45,19 @@ class CarveReconstructor:
     """Depth tolerance, in voxels, for visibility tests."""
     smooth: float = 0.75
     """Gaussian sigma (voxels) that smooths the distance transform of the carved occupancy."""
+    paint: Literal["best-view", "views", "none"] = "best-view"
+    """How the surface voxels of T take their colour: ``best-view``, from the one edited view that sees
+    each most squarely (fast; it can spill onto a surface just behind an occluding contour); ``views``,
+    from every view that really sees them, weighted by viewing angle and faded at edges
+    (:func:`~.color.paint_surface`: no spill, about 1.3–2× carving's time at A = 256, and on the
+    ground-truth cases not more precise, see issue 10's note); ``none``, the original's colours (for a
+    caller that paints the surface itself)."""
+    color: ColorConfig = field(default_factory=ColorConfig)
+    """The ``views`` painting's settings."""
+
+    def __post_init__(self) -> None:
+        if self.paint not in ("views", "best-view", "none"):
+            raise ValueError(f"paint must be views, best-view or none, got {self.paint!r}")
 
     def reconstruct(self, edited: Views, original_views: Views, original: Field, user_masks: np.ndarray) -> Field:
         rig = original_views.rig
@@ -91,7 +107,10 @@ class CarveReconstructor:
                                    depth_o, tol)]
             cand = np.insert(cand, np.searchsorted(cand, extra), extra)  # sorted, disjoint
         result = PatchedField(original, box, sdf, owned(original.color_in(box)))
-        self._recolor(result, original, edited, cand, tol, zone)
+        if self.paint == "views":
+            paint_surface(result, original, edited, cand, self.color, changed=zone, original_views=original_views)
+        elif self.paint == "best-view":
+            self._recolor(result, original, edited, cand, tol, zone)
         return mark_edited(result, original, box)
 
     @staticmethod

@@ -57,18 +57,9 @@ from .color import ColorConfig, paint_surface
 Box = tuple[slice, slice, slice]
 
 
-class _Hull(CarveReconstructor):
-    """Carving without its colour step (``fit`` paints the surface it keeps)."""
-
-    def _recolor(self, *args, **kwargs) -> None:
-        return None
-
-
 def _hull() -> CarveReconstructor:
-    """Carving that skips its colour step: by its own switch where it has one, else by :class:`_Hull`."""
-    if "paint" in getattr(CarveReconstructor, "__dataclass_fields__", {}):
-        return CarveReconstructor(paint=False)
-    return _Hull()
+    """Carving without its colour step (``fit`` paints the surface it keeps)."""
+    return CarveReconstructor(paint="none")
 
 
 @dataclass
