@@ -38,6 +38,8 @@ SCRIPT = textwrap.dedent('''
                 d["groups"] = [g.name for g in o.vertex_groups]
                 d["weighted"] = sum(1 for v in o.data.vertices if any(g.weight > 0 for g in v.groups))
                 d["vertices"] = len(o.data.vertices)
+                keys = o.data.shape_keys
+                d["shape_keys"] = [k.name for k in keys.key_blocks] if keys else []
                 d["images"] = sorted({n.image.name for s in o.material_slots if s.material and s.material.node_tree
                                       for n in s.material.node_tree.nodes if n.type == "TEX_IMAGE" and n.image})
             if o.type == "ARMATURE":
@@ -88,6 +90,7 @@ def test_the_edited_robot_opens_in_blender_rigged_and_animated(tmp_path):
     assert patch["armatures"] == arm and patch["groups"]
     assert set(patch["groups"]) <= set(after["objects"][arm[0]]["bones"])
     assert patch["weighted"] == patch["vertices"]
+    assert patch["shape_keys"] == ["Basis", "Angry", "Surprised", "Sad"]  # the face's shape keys move it too
     # the parts the cut touched have the triangles the document holds; the rest are as before
     doc = read_document(out)
     for k in meshes.cuts:

@@ -170,3 +170,36 @@ def test_grounded_without_weights_is_one_line(scene, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "\n" not in err and "grounding-dino" in err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("extra", [[], ["--weights-gtr", "nowhere"]], ids=["no-weights", "missing-path"])
+def test_bench_with_gtr_and_missing_weights_is_one_line_and_writes_nothing(tmp_path, capsys, extra):
+    out = tmp_path / "bench"
+    rc = main(["bench", "--quick", "--reconstruct", "carve", "gtr", "--out", str(out), *extra])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "\n" not in err and "--weights-gtr" in err and "snap-research/gtr" in err
+    assert not out.exists()
+
+
+def test_bench_with_a_checkpoint_that_is_not_gtrs_fails_before_any_case(tmp_path, capsys):
+    """--weights-gtr alone adds gtr to the backends; a checkpoint of another architecture (a tiny GTR)
+    is refused in one line naming the file, before a case is made, and nothing is written."""
+    from test_reconstruct_gtr import TINY, _save
+
+    from preditor3d.reconstruct.gtr.loading import CKPT_FILE, build
+
+    (tmp_path / "gtr").mkdir()
+    _save(tmp_path / "gtr" / CKPT_FILE, *build(TINY))
+    out = tmp_path / "bench"
+    rc = main(["bench", "--quick", "--weights-gtr", str(tmp_path / "gtr"), "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "\n" not in err and CKPT_FILE in err and "GTR's generator" in err
+    assert not out.exists()
+
+
+def test_bench_defaults_add_gtr_only_with_its_weights():
+    from preditor3d.cli import build_parser
+
+    assert build_parser().parse_args(["bench"]).reconstruct is None  # carve, fit (+ gtr with --weights-gtr)
+    args = build_parser().parse_args(["bench", "--reconstruct", "gtr", "--weights-gtr", "w", "--gtr-refine"])
+    assert args.reconstruct == ["gtr"] and args.weights_gtr == "w" and args.gtr_refine

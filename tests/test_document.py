@@ -267,3 +267,136 @@ def test_bad_outputs_are_refused_in_one_line_and_write_nothing(tmp_path):
     assert not list(tmp_path.iterdir())
     plain = asset_from_parts([Part("p", p.mesh) for p in asset.parts])  # no file behind it: through trimesh
     assert write_result(plain, dict(meshes), tmp_path / "x.glb") == [tmp_path / "x.glb"]
+
+
+# ------------------------------------------------------------------------------------- morph targets
+def morph_document(path):
+    """A still glTF of two spheres, each mesh with 2 named morph targets (POSITION + NORMAL, POSITION only):
+    "Shape" under a rotated, non-uniformly scaled node, "Other" (untouched by the edit) off to the side."""
+    import pygltflib
+
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    v = np.asarray(ball.vertices, np.float32)
+    n = np.asarray(ball.vertex_normals, np.float32)
+    f = np.asarray(ball.faces, np.uint16).reshape(-1)
+    deltas = [(0.2 * v, 0.1 * n[:, [1, 2, 0]]), (np.c_[np.zeros(len(v)), 0.3 * v[:, 0], 0.1 * v[:, 2] ** 2], None)]
+    blob, views, accessors = bytearray(), [], []
+
+    def add(arr, target, bounds=False, scalar=False):
+        views.append(pygltflib.BufferView(buffer=0, byteOffset=len(blob), byteLength=arr.nbytes, target=target))
+        blob.extend(arr.astype(arr.dtype).tobytes())
+        blob.extend(b"\0" * ((-len(blob)) % 4))
+        acc = pygltflib.Accessor(bufferView=len(views) - 1, componentType=5123 if scalar else 5126, count=len(arr),
+                                 type="SCALAR" if scalar else "VEC3")
+        if bounds:
+            acc.min, acc.max = arr.min(axis=0).tolist(), arr.max(axis=0).tolist()
+        accessors.append(acc)
+        return len(accessors) - 1
+
+    meshes = []
+    for name, scale in (("Shape", 1.0), ("Other", 0.5)):
+        attrs = pygltflib.Attributes(POSITION=add(v * scale, ARRAY, bounds=True), NORMAL=add(n, ARRAY))
+        targets = []
+        for dp, dn in deltas:
+            t = {"POSITION": add((dp * scale).astype(np.float32), ARRAY, bounds=True)}
+            if dn is not None:
+                t["NORMAL"] = add(dn.astype(np.float32), ARRAY)
+            targets.append(t)
+        prim = pygltflib.Primitive(attributes=attrs, indices=add(f, 34963, scalar=True), targets=targets, mode=4)
+        meshes.append(pygltflib.Mesh(name=name, primitives=[prim], weights=[0.25, 0.0],
+                                     extras={"targetNames": [f"{name}_grow", f"{name}_lean"]}))
+    nodes = [pygltflib.Node(name="Shape", mesh=0, rotation=[0.0, 0.0, float(np.sin(0.3)), float(np.cos(0.3))],
+                            scale=[2.0, 1.0, 1.5]),
+             pygltflib.Node(name="Other", mesh=1, translation=[4.0, 0.0, 0.0])]
+    gltf = pygltflib.GLTF2(asset=pygltflib.Asset(version="2.0"), scene=0, scenes=[pygltflib.Scene(nodes=[0, 1])],
+                           nodes=nodes, meshes=meshes, accessors=accessors, bufferViews=views,
+                           buffers=[pygltflib.Buffer(byteLength=len(blob))])
+    gltf.set_binary_blob(bytes(blob))
+    gltf.save_binary(str(path))
+    return path
+
+
+ARRAY = 34962
+
+
+@pytest.fixture(scope="module")
+def morphed(tmp_path_factory):
+    src = morph_document(tmp_path_factory.mktemp("morph") / "shapes.glb")
+    asset, meshes = notch_edit(src, "Shape", resolution=40, size=8, on_surface=True)
+    return src, asset, meshes, write_result(asset, meshes, src.with_name("shapes-edited.glb"))[0]
+
+
+def test_the_patch_keeps_the_edited_meshs_morph_targets(morphed):
+    src, asset, meshes, out = morphed
+    before, after = read_document(src), read_document(out)
+    g0, g = before.gltf, after.gltf
+    patch_node = g.nodes[-1]
+    assert patch_node.name == PATCH_NODE and patch_node.skin is None
+    mesh = g.meshes[patch_node.mesh]
+    prim = mesh.primitives[0]
+    assert mesh.extras == {"targetNames": ["Shape_grow", "Shape_lean"]} and mesh.weights == [0.25, 0.0]
+    assert len(prim.targets) == 2 and set(prim.targets[0]) == {"POSITION", "NORMAL"} and set(prim.targets[1]) == {"POSITION"}
+    nv = len(meshes.patch.vertices)
+    assert g.accessors[prim.attributes.POSITION].count == nv
+    # each patch vertex moves like its source vertex, seen from the patch's frame (the patch node sits at
+    # the root: its frame is the world's; the source's deltas are in its rotated, scaled node's frame)
+    k = asset.part_names.index("Shape")
+    offset = sum(len(p.mesh.vertices) for p in asset.parts[:k])
+    local = meshes.patch.source - offset
+    assert ((local >= 0) & (local < len(asset.parts[k].mesh.vertices))).all()
+    lin = world_matrices(g0)[0][:3, :3]
+    own = ~meshes.patch.seam
+    assert own.sum() > 20
+    src_prim = g0.meshes[0].primitives[0]
+    for t, target in enumerate(prim.targets):
+        acc = g.accessors[target["POSITION"]]
+        got = after.read(target["POSITION"]).astype(np.float64)
+        assert acc.count == nv and acc.min is not None and acc.max is not None
+        np.testing.assert_allclose(acc.min, got.min(axis=0))
+        np.testing.assert_allclose(acc.max, got.max(axis=0))
+        want = before.read(src_prim.targets[t]["POSITION"]).astype(np.float64)[local] @ lin.T
+        np.testing.assert_allclose(got[own], want[own], atol=1e-6)
+        assert np.abs(got).max() > 0.05
+        if "NORMAL" in target:
+            dn = before.read(src_prim.targets[t]["NORMAL"]).astype(np.float64)[local] @ np.linalg.inv(lin)
+            np.testing.assert_allclose(after.read(target["NORMAL"])[own], dn[own], atol=1e-6)
+    # the seam stays closed under every target: morphed seam copies land on the morphed kept triangles
+    cut_prim = g.meshes[g.nodes[0].mesh].primitives[0]
+    kept = after.read(cut_prim.attributes.POSITION).astype(np.float64)
+    patch_pos = after.read(prim.attributes.POSITION).astype(np.float64)
+    seam = meshes.patch.seam
+    assert seam.sum() > 5
+    for t in range(2):
+        kept_m = (kept + after.read(cut_prim.targets[t]["POSITION"])) @ lin.T
+        patch_m = patch_pos + after.read(prim.targets[t]["POSITION"])
+        d = np.linalg.norm(patch_m[seam][:, None] - kept_m[None], axis=2).min(axis=1)
+        assert d.max() < 1e-5
+
+
+def test_morph_targets_of_untouched_meshes_are_the_same_bytes(morphed):
+    src, asset, meshes, out = morphed
+    before, after = read_document(src), read_document(out)
+    assert {asset.parts[k].name for k in meshes.cuts} == {"Shape"}
+    m0, m1 = before.gltf.meshes[1], after.gltf.meshes[after.gltf.nodes[1].mesh]
+    assert (m1.name, m1.weights, m1.extras) == (m0.name, m0.weights, m0.extras)
+    for t0, t1 in zip(m0.primitives[0].targets, m1.primitives[0].targets, strict=True):
+        assert set(t0) == set(t1)
+        for name in t0:
+            assert before.read(t0[name]).tobytes() == after.read(t1[name]).tobytes()
+
+
+def test_a_morphed_patch_passes_the_gltf_validator(morphed, gltf_validator):
+    report = gltf_validator(morphed[3])
+    errors = [f"{m['code']} at {m.get('pointer')}" for m in report["issues"]["messages"] if m["severity"] == 0]
+    assert report["issues"]["numErrors"] == 0, errors
+    assert report["info"]["hasMorphTargets"]
+
+
+def test_the_robots_head_patch_gets_the_faces_shape_keys(robot_head):
+    _, _, written = robot_head
+    g = read_document(written[0]).gltf
+    mesh = g.meshes[g.nodes[-1].mesh]
+    assert mesh.extras == {"targetNames": ["Angry", "Surprised", "Sad"]} and mesh.weights == [0.0, 0.0, 0.0]
+    n = g.accessors[mesh.primitives[0].attributes.POSITION].count
+    assert [g.accessors[t["POSITION"]].count for t in mesh.primitives[0].targets] == [n, n, n]
+

@@ -99,3 +99,35 @@ def test_bench_command_writes_its_report(tmp_path, capsys):
     assert {r["reconstruct"] for r in recon} == {"carve", "fit"}
     assert all(0 <= r["iou_between"] <= 1 and r["chamfer_inside_gt_e3"] >= 0 for r in recon)
     assert any(r["mask_iou_colour"] is not None for r in recon)
+
+
+def test_reconstruction_bench_scores_a_ready_made_gtr_on_every_case(tmp_path):
+    """A tiny random GTR (the real architecture, :mod:`test_reconstruct_gtr`'s) passed in once is used for
+    the case: one finite gtr score per case next to carve's, and the table has its row."""
+    pytest.importorskip("torch")
+    import torch
+    from test_reconstruct_gtr import TINY, tiny_level
+
+    from preditor3d.evaluate.report import reconstruction_table
+    from preditor3d.evaluate.runner import run_reconstruction_bench
+    from preditor3d.reconstruct.gtr import GTRReconstructor, build
+    from preditor3d.reconstruct.gtr.reconstructor import GTRReconstructConfig
+
+    infos = make_cases(tmp_path, meshes=["truck"], kinds=("add",))
+    case = load_case(infos[0].dir)
+    torch.manual_seed(0)
+    tiny = build(TINY)
+    level = tiny_level(tiny, case.edited_views(), GridSpec.unit(32))  # a surface for random weights
+    gtr = GTRReconstructor(generator=tiny[0], field=tiny[1], config=GTRReconstructConfig(level=level))
+    calls = []
+    real = gtr.reconstruct
+    gtr.reconstruct = lambda *a: calls.append(1) or real(*a)
+    recon, rows = run_reconstruction_bench([case], ["carve", "gtr"], resolution=32, lifting=False,
+                                           figure_cases=0, reconstructors={"gtr": gtr})
+    assert [r.reconstruct for r in recon] == ["carve", "gtr"] and rows == []
+    g = recon[1]
+    assert g.case == case.dir.name and calls == [1]
+    assert all(np.isfinite(v) for v in (g.chamfer_inside_gt_e3, g.chamfer_inside_outer_e3, g.iou_between,
+                                        g.iou_above, g.seconds_reconstruct))
+    assert 0 <= g.iou_between <= 1 and 0 <= g.iou_above <= 1 and g.chamfer_inside_gt_e3 >= 0
+    assert f"| {case.dir.name} | gtr |" in reconstruction_table(recon)

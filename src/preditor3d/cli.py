@@ -213,8 +213,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--clip-weights", metavar="PATH", help="CLIP weights for the direction metrics")
     b.add_argument("--quick", action="store_true", help="a small subset of cases (for a smoke run; your "
                    "--meshes are all kept)")
-    b.add_argument("--reconstruct", nargs="+", default=["carve", "fit"], choices=("carve", "fit"),
-                   help="reconstruction backends compared on the add and replace cases")
+    b.add_argument("--reconstruct", nargs="+", default=None, choices=("carve", "fit", "gtr"),
+                   help="reconstruction backends compared on the add and replace cases (default: carve and "
+                   "fit, and gtr when --weights-gtr is given)")
+    b.add_argument("--weights-gtr", metavar="PATH", help="GTR's ckpt.pth (or its folder) from snap-research/gtr, "
+                   "for the gtr backend (Snap Inc. Non-Commercial License: non-commercial research use only)")
+    b.add_argument("--gtr-refine", action="store_true", help="with the gtr backend: GTR's per-object texture "
+                   "refinement (50 steps on the edited views)")
+    b.add_argument("--device", default="cpu", help="torch device of the gtr backend: cpu, cuda, cuda:N or mps")
     b.add_argument("--shapes", action=argparse.BooleanOptionalAction, default=None,
                    help="also compare them on curved shapes added to the bundled meshes (default: unless --quick)")
 
@@ -540,13 +546,20 @@ def _cmd_bench(args) -> int:
         from .evaluate.clip import preflight as clip_preflight
 
         clip_preflight(args.clip_weights)  # asked for explicitly: a bad path is an error, not a note
+    reconstructions = args.reconstruct or ["carve", "fit"] + (["gtr"] if args.weights_gtr is not None else [])
+    if "gtr" in reconstructions:  # as edit: the weights are found and checked before anything is written
+        from .devices import check_device
+
+        args.device = check_device(args.device)
+        _preflight_weights(mvdream=False, grounded=False, args=args, gtr=True)
     out = Path(args.out)
     stage = staged_folder(out, force=args.force, names=BENCH_FILES,
                           inputs=list(iter_files(meshes)) if meshes else [])
     with stage:
         paths = bench_command(stage.dir, meshes_dir=meshes, resolutions=args.resolution, merges=args.merge,
                               regions=args.regions, clip_weights=args.clip_weights, quick=args.quick,
-                              reconstructions=args.reconstruct, shapes=args.shapes)
+                              reconstructions=reconstructions, shapes=args.shapes, weights_gtr=args.weights_gtr,
+                              gtr_refine=args.gtr_refine, device=args.device)
     print(f"bench written: {out / paths['markdown'].name} and {out / paths['html'].name}")
     return 0
 

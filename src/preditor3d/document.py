@@ -11,7 +11,9 @@ extensions) is left as it was.
 A patch next to moving parts moves with them: when the parts it replaces are skinned or hang under
 animated nodes, the patch is a skinned mesh whose joints and weights come from the nearest original
 vertex (its skin's joints and weights, or, for a rigid part, the animated node that carries it); when a
-single animated node that is no skin's joint carries them all, the patch is simply its child.
+single animated node that is no skin's joint carries them all, the patch is simply its child. It keeps
+the shape keys too: where the parts it replaces have morph targets, the patch has the same targets (names
+and default weights), each vertex with its source vertex's delta.
 
 :func:`write_result` is the one entry point: glTF/GLB inputs written as glTF/GLB go through the document;
 any other combination is written through trimesh (:func:`~preditor3d.asset.write_scene`).
@@ -377,6 +379,7 @@ def edit_document(asset: Asset, assembled, doc: Document) -> dict:
         by_node.setdefault(sources[k].node, []).append(k)
     replaced = 0
     originals = {k: gltf.meshes[s.mesh].primitives[s.primitive] for k, s in enumerate(sources) if s is not None}
+
     for n, parts in by_node.items():
         node = gltf.nodes[n]
         mesh_index = node.mesh
@@ -439,6 +442,7 @@ def _add_patch(asset: Asset, assembled, doc: Document, sources: list[Source | No
     motion = {k: m for k, m in motion.items() if k in set(src_part.tolist())}
     skinned = any(m[0] != "static" for m in motion.values())
     positions = patch.vertices.astype(np.float64).copy()
+    frame = np.broadcast_to(np.eye(3), (len(positions), 3, 3)).copy()  # input frame -> patch frame, per vertex
     # one animated node carries every part the patch replaces, and it is no skin's joint: the patch hangs
     # under it (a rigid child moves exactly as its parent, and the node stays a plain node in every tool)
     carriers = {what for kind, what in motion.values()}
@@ -449,6 +453,7 @@ def _add_patch(asset: Asset, assembled, doc: Document, sources: list[Source | No
         parent = carriers.pop()
         inv = np.linalg.inv(world[parent])
         positions = positions @ inv[:3, :3].T + inv[:3, 3]
+        frame[:] = inv[:3, :3]
         skinned = False
     joint_rows = np.zeros((len(positions), 4), np.int64)
     weight_rows = np.zeros((len(positions), 4), np.float32)
@@ -504,6 +509,7 @@ def _add_patch(asset: Asset, assembled, doc: Document, sources: list[Source | No
                 mats = skin_matrices(doc, s.node, prim, world)[vid]
                 inv = np.linalg.inv(mats)
                 positions[sel] = np.einsum("vij,vj->vi", inv[:, :3, :3], positions[sel]) + inv[:, :3, 3]
+                frame[sel] = inv[:, :3, :3]
                 # copies along the seam: their kept twin's own bind-space position
                 twin = patch.seam_part[sel] == k
                 if twin.any() and cut is not None:
@@ -517,6 +523,7 @@ def _add_patch(asset: Asset, assembled, doc: Document, sources: list[Source | No
                 # the slot's bind matrix may be a skin's: positions in the space where it holds
                 to_bind = np.linalg.inv(world.get(carrier, np.eye(4)) @ ibms[j])
                 positions[sel] = positions[sel] @ to_bind[:3, :3].T + to_bind[:3, 3]
+                frame[sel] = to_bind[:3, :3]
                 joint_rows[sel, 0] = j
                 weight_rows[sel, 0] = 1.0
         weight_rows /= np.maximum(weight_rows.sum(axis=1, keepdims=True), 1e-12)
@@ -548,12 +555,18 @@ def _add_patch(asset: Asset, assembled, doc: Document, sources: list[Source | No
         jdtype = np.uint8 if len(joints) < 256 else np.uint16
         attrs.JOINTS_0 = doc.add_accessor(joint_rows.astype(jdtype))
         attrs.WEIGHTS_0 = doc.add_accessor(weight_rows)
+    morph = _patch_targets(asset, patch, doc, sources, originals, cuts, src_part, src_local, frame, world)
     material.pbrMetallicRoughness = pbr
     gltf.materials.append(material)
     idx_dtype = np.uint16 if len(positions) < 65535 else np.uint32
     indices = doc.add_accessor(patch.faces.reshape(-1).astype(idx_dtype), target=ELEMENT_ARRAY_BUFFER, type_="SCALAR")
     prim = pygltflib.Primitive(attributes=attrs, indices=indices, material=len(gltf.materials) - 1, mode=4)
-    gltf.meshes.append(pygltflib.Mesh(name="preditor3d_edited_region", primitives=[prim]))
+    patch_mesh = pygltflib.Mesh(name="preditor3d_edited_region", primitives=[prim])
+    if morph is not None:
+        prim.targets, patch_mesh.weights, names = morph
+        if names is not None:
+            patch_mesh.extras = {"targetNames": names}
+    gltf.meshes.append(patch_mesh)
     node = pygltflib.Node(name=PATCH_NODE, mesh=len(gltf.meshes) - 1,
                           extras={"preditor3d": {"edited_region": True}})
     if skinned:
@@ -570,7 +583,89 @@ def _add_patch(asset: Asset, assembled, doc: Document, sources: list[Source | No
             gltf.scene = 0
         gltf.scenes[gltf.scene or 0].nodes.append(len(gltf.nodes) - 1)
     return {"patch_skinned": skinned, "patch_node": len(gltf.nodes) - 1, "patch_joints": len(joints),
-            "patch_parent": parent}
+            "patch_parent": parent, "patch_targets": 0 if morph is None else len(morph[0])}
+
+
+def _as_float(doc: Document, index: int) -> np.ndarray:
+    """An accessor's values as float64, normalized integers (quantized data) scaled to [-1, 1] / [0, 1]."""
+    acc = doc.gltf.accessors[index]
+    v = doc.read(index)
+    dtype = np.dtype(_DTYPE[acc.componentType])
+    out = v.astype(np.float64)
+    if acc.normalized and np.issubdtype(dtype, np.integer):
+        out = np.maximum(out / np.iinfo(dtype).max, -1.0)
+    return out
+
+
+def _target_names(mesh) -> list | None:
+    names = mesh.extras.get("targetNames") if isinstance(mesh.extras, dict) else None
+    return list(names) if isinstance(names, list) else None
+
+
+def _patch_targets(asset: Asset, patch, doc: Document, sources: list, originals: dict, cuts: dict,
+                   src_part: np.ndarray, src_local: np.ndarray, frame: np.ndarray, world: dict):
+    """Morph targets for the patch, so the input's shape keys move the edited region too: (targets, the
+    mesh's default weights, its ``extras.targetNames``), or None when no part the patch comes from has any.
+
+    Each patch vertex takes the delta of its source vertex (``patch.source``, the vertex its skin comes
+    from; a copy along the seam takes its kept twin's own, interpolated delta, so the seam stays closed
+    under every target), turned from the input's frame into the patch's (``frame``, the linear part of
+    what its position went through; normal deltas by the inverse transpose). The targets are those of
+    the input mesh most patch vertices come from, among meshes that have targets; other meshes with the
+    same number of targets (and the same names, where both name them) lend their deltas too, meshes with
+    a different count or other names do not (their vertices of the patch keep a zero delta): a mesh's
+    targets mean nothing to another one's."""
+    gltf = doc.gltf
+    has = {k: len(originals[k].targets) for k in set(src_part.tolist())
+           if k in originals and originals[k].targets}
+    if not has:
+        return None
+    count = np.bincount(src_part, minlength=len(asset.parts))
+    votes: dict[int, int] = {}
+    for k in has:
+        votes[sources[k].mesh] = votes.get(sources[k].mesh, 0) + int(count[k])
+    chosen = max(votes, key=votes.get)
+    n_targets = has[next(k for k in has if sources[k].mesh == chosen)]  # one count per mesh (glTF rule)
+    names = _target_names(gltf.meshes[chosen])
+    lend = [k for k in has if has[k] == n_targets and (sources[k].mesh == chosen or names is None or
+            _target_names(gltf.meshes[sources[k].mesh]) in (None, names))]
+    nv = len(patch.vertices)
+    pos_d = np.zeros((n_targets, nv, 3))
+    nrm_d = np.zeros((n_targets, nv, 3))
+    with_normal = [False] * n_targets
+    for k in lend:
+        sel = np.flatnonzero(src_part == k)
+        s, prim, cut = sources[k], originals[k], cuts.get(k)
+        node = gltf.nodes[s.node]
+        if node.skin is not None and prim.attributes.JOINTS_0 is not None and prim.attributes.WEIGHTS_0 is not None:
+            place = skin_matrices(doc, s.node, prim, world)[src_local[sel], :3, :3]  # the asset's rest pose
+        else:
+            place = np.broadcast_to(world.get(s.node, np.eye(4))[:3, :3], (len(sel), 3, 3))
+        to_patch = np.einsum("vij,vjk->vik", frame[sel], place)
+        normal_map = np.linalg.pinv(to_patch).transpose(0, 2, 1)
+        twin = (patch.seam_part[sel] == k) & (patch.seam_local[sel] >= 0) if patch.seam_part is not None else \
+            np.zeros(len(sel), bool)
+        for t, target in enumerate(prim.targets):
+            items = target if isinstance(target, dict) else target.__dict__
+            for name, into, linear in (("POSITION", pos_d, to_patch), ("NORMAL", nrm_d, normal_map)):
+                if items.get(name) is None:
+                    continue
+                d = _as_float(doc, items[name])[:, :3]
+                rows = d[src_local[sel]]
+                if twin.any():
+                    full = cut.values(d) if cut is not None else d
+                    rows[twin] = full[patch.seam_local[sel][twin]]
+                into[t, sel] = np.einsum("vij,vj->vi", linear, rows)
+                with_normal[t] |= name == "NORMAL"
+    targets = []
+    for t in range(n_targets):
+        entry = {"POSITION": doc.add_accessor(pos_d[t].astype(np.float32), bounds=True)}
+        if with_normal[t]:
+            entry["NORMAL"] = doc.add_accessor(nrm_d[t].astype(np.float32))
+        targets.append(entry)
+    weights = gltf.meshes[chosen].weights
+    weights = [float(w) for w in weights] if weights and len(weights) == n_targets else None
+    return targets, weights, names if names is not None and len(names) == n_targets else None
 
 
 def split_by_motion(asset: Asset, patch, motion: dict, v_off: np.ndarray):

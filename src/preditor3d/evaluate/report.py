@@ -226,7 +226,9 @@ RECON_CONVENTION = ("Each add / replace case (and curved shapes added to bundled
                     "zero level, buried faces left out). IoU: pixels whose visible surface lies in the "
                     "region (dilated by 5 voxels), output vs ground truth, mean over novel views between the "
                     "editing views (azimuth 45/135/225/315°, elevation 15°) and from above (elevation 60°, "
-                    "60°, 85°). Seconds: the reconstruction stage alone.")
+                    "60°, 85°). Seconds: the reconstruction stage alone. Backends: carve (silhouette carving), fit "
+                    "(the carving made as round as its silhouettes allow), gtr (the paper's GTR, with --weights-gtr; "
+                    "its weights are loaded once before the first case, not counted in its seconds).")
 LIFT_CONVENTION = ("M_i ∪ M_e against the true region voxelised with a 1-voxel margin: visibility lifting (the "
                    "pipeline's) and colour-coded lifting (regions painted in a preset colour, reconstructed "
                    "with the first backend, read back by a colour threshold; the paper's Sec. 3.3).")

@@ -312,8 +312,10 @@ BETWEEN_VIEWS: tuple[tuple[float, float], ...] = ((45, 15), (135, 15), (225, 15)
 ABOVE_VIEWS: tuple[tuple[float, float], ...] = ((45, 60), (225, 60), (0, 85))
 #: The views of the bench's figure (45°, 135°, from above).
 FIGURE_VIEWS: tuple[tuple[float, float], ...] = ((45, 15), (135, 15), (45, 70))
-#: Reconstruction backends ``bench`` compares.
+#: Reconstruction backends ``bench`` compares by default (``gtr`` joins them when its weights are given).
 RECONSTRUCTIONS = ("carve", "fit")
+#: Every reconstruction backend ``bench`` can compare.
+RECONSTRUCTION_CHOICES = ("carve", "fit", "gtr")
 
 
 def view_rig(views: Iterable[tuple[float, float]], radius: float, size: int = 256) -> "Rig":
@@ -371,9 +373,11 @@ class ReconScore:
 
 def score_reconstruction(case, reconstruct: str = "carve", resolution: int = 128, regions: str = "given",
                          detector=None, refs: dict[str, Any] | None = None, lifting: bool = False,
-                         figure: bool = False, merge: str = "average", seed: int = 0
+                         figure: bool = False, merge: str = "average", seed: int = 0, reconstructor=None
                          ) -> tuple[ReconScore, dict[str, np.ndarray]]:
     """Run the pipeline on a case with reconstruction backend ``reconstruct``; score its edited region.
+    ``reconstructor``: the backend's object, built by the caller (a learned one, its weights loaded once
+    for a whole bench); by default one is made from the name (model-free backends only need the name).
     ``lifting`` also lifts the regions by colour coding (:func:`preditor3d.lift.colour.lift_colour`, with
     the same reconstructor). Returns the score and, with ``figure``, renders (rgb, alpha) of the output
     from :data:`FIGURE_VIEWS`."""
@@ -386,8 +390,9 @@ def score_reconstruction(case, reconstruct: str = "carve", resolution: int = 128
     original = refs["original"]
     views_e = case.edited_views()
     views_i = render(original, views_e.rig)
-    reconstructor = FitReconstructor() if reconstruct == "fit" and "fit" not in RECONSTRUCTORS.names \
-        else RECONSTRUCTORS.create(reconstruct)
+    if reconstructor is None:
+        reconstructor = FitReconstructor() if reconstruct == "fit" and "fit" not in RECONSTRUCTORS.names \
+            else RECONSTRUCTORS.create(reconstruct)
     config = EditConfig(resolution=resolution, merge=MergeConfig(merge), progress=False)
     masks = case.user_masks()
     result = run_edit(original, masks, ProvidedEditor(views_e), detector, reconstructor, config=config,
@@ -440,15 +445,19 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
 
 def run_reconstruction_bench(cases: Iterable, reconstructions: Iterable[str] = RECONSTRUCTIONS,
                              resolution: int = 128, regions: str = "given", lifting: bool = True,
-                             figure_cases: int = 3, progress: bool = False, merge: str = "average"
+                             figure_cases: int = 3, progress: bool = False, merge: str = "average",
+                             reconstructors: dict[str, Any] | None = None
                              ) -> tuple[list[ReconScore], list[tuple[str, dict[str, np.ndarray]]]]:
     """Score every add / replace case (others are skipped: nothing new to reconstruct) with every
-    reconstruction backend; colour-coded lifting on the first backend. Returns the scores and, for the
-    first ``figure_cases`` cases, the figure's renders as (label, images) rows: truth, then each backend."""
+    reconstruction backend; colour-coded lifting on the first backend. ``reconstructors``: backend objects
+    by name, used for every case (``gtr`` with its weights loaded once); the other names are made per
+    case. Returns the scores and, for the first ``figure_cases`` cases, the figure's renders as
+    (label, images) rows: truth, then each backend."""
     from tqdm.auto import tqdm
 
     cases = [c for c in cases if c.info.kind in ("add", "replace")]
     reconstructions = list(reconstructions)
+    reconstructors = reconstructors or {}
     scores: list[ReconScore] = []
     rows: list[tuple[str, dict[str, np.ndarray]]] = []
     for n, case in enumerate(tqdm(cases, disable=not progress, desc="reconstruct", unit="case")):
@@ -457,7 +466,7 @@ def run_reconstruction_bench(cases: Iterable, reconstructions: Iterable[str] = R
         for j, r in enumerate(reconstructions):
             score, images = score_reconstruction(case, r, resolution, regions, detector, refs,
                                                  lifting=lifting and j == 0, figure=n < figure_cases,
-                                                 merge=merge)
+                                                 merge=merge, reconstructor=reconstructors.get(r))
             scores.append(score)
             if images:
                 if j == 0:
@@ -491,16 +500,32 @@ def usable_meshes(folder: Path) -> tuple[list[Path], list[str]]:
     return ok, notes
 
 
+def gtr_reconstructor(weights: str | Path | None = None, device: str = "cpu", refine_texture: bool = False):
+    """The ``gtr`` backend with its weights loaded now (once for a whole bench, so that no case's seconds
+    include the loading). Raises :class:`~preditor3d.weights.MissingWeightsError` or
+    :class:`~preditor3d.weights.DamagedWeightsError` (one line) when the checkpoint is missing or wrong."""
+    from ..reconstruct.gtr.loading import load_gtr
+    from ..reconstruct.gtr.reconstructor import GTRReconstructConfig, GTRReconstructor
+
+    config = GTRReconstructConfig(device=device, refine_texture=refine_texture)
+    generator, field = load_gtr(weights, device=device)
+    return GTRReconstructor(weights, config, generator=generator, field=field)
+
+
 def bench_command(out: Path, meshes_dir: str | Path | None = None, resolutions: Iterable[int] = (128,),
                   merges: Iterable[str] = MODES, regions: Iterable[str] = ("change", "given"),
                   clip_weights: str | None = None, quick: bool = False,
-                  reconstructions: Iterable[str] = RECONSTRUCTIONS, shapes: bool | None = None) -> dict[str, Path]:
+                  reconstructions: Iterable[str] | None = None, shapes: bool | None = None,
+                  weights_gtr: str | Path | None = None, gtr_refine: bool = False, device: str = "cpu",
+                  reconstructors: dict[str, Any] | None = None) -> dict[str, Path]:
     """``preditor3d bench``: make the cases, run and score them, add CLIP metrics where weights exist,
     compare the reconstruction backends and the two liftings on the add / replace cases (and, with
     ``shapes``, on curved shapes added to bundled meshes; default: unless ``quick``), write the report.
     Every option is checked before the first case is made; a user mesh that cannot be used, and a region
     backend whose weights are missing, are skipped with a note in the report. ``quick``: the first bundled
-    meshes and every one of the user's, a third of the case kinds, one reconstruction case."""
+    meshes and every one of the user's, a third of the case kinds, one reconstruction case.
+    ``reconstructions`` (default: carve and fit, and gtr when ``weights_gtr`` is given): ``gtr`` is built
+    once with its weights loaded before the first case (``reconstructors`` may hold it ready-made)."""
     from ..gtedit import DEFAULT_MESHES, load_case, make_cases
     from ..segment import DETECTORS
     from ..weights import MissingWeightsError
@@ -518,11 +543,16 @@ def bench_command(out: Path, meshes_dir: str | Path | None = None, resolutions: 
             raise ValueError(f"resolution must be a whole number ≥ 16, got {a!r}")
     from ..reconstruct import RECONSTRUCTORS
 
-    reconstructions = list(reconstructions)
+    if reconstructions is None:
+        reconstructions = RECONSTRUCTIONS + (("gtr",) if weights_gtr is not None else ())
+    reconstructions = list(dict.fromkeys(reconstructions))
+    known = tuple(dict.fromkeys(RECONSTRUCTORS.names + RECONSTRUCTION_CHOICES))
     for r in reconstructions:
-        if r not in RECONSTRUCTORS.names and r != "fit":
-            raise ValueError(f"reconstruction must be one of {', '.join(dict.fromkeys(RECONSTRUCTORS.names + ('fit',)))}"
-                             f", got {r!r}")
+        if r not in known:
+            raise ValueError(f"reconstruction must be one of {', '.join(known)}, got {r!r}")
+    reconstructors = dict(reconstructors or {})
+    if "gtr" in reconstructions and "gtr" not in reconstructors:
+        reconstructors["gtr"] = gtr_reconstructor(weights_gtr, device, gtr_refine)  # a bad checkpoint fails here
     notes: list[str] = []
     bundled: list = list(DEFAULT_MESHES[:QUICK_MESHES] if quick else DEFAULT_MESHES)
     user: list[Path] = []
@@ -585,5 +615,5 @@ def bench_command(out: Path, meshes_dir: str | Path | None = None, resolutions: 
             recon_cases = [load_case(i.dir) for i in make_shape_cases(out / "cases", meshes=SHAPE_MESHES)] + recon_cases
         recon, rows = run_reconstruction_bench(recon_cases[:1] if quick else recon_cases, reconstructions,
                                                resolution=max(resolutions), regions="given",
-                                               figure_cases=1 if quick else 3)
+                                               figure_cases=1 if quick else 3, reconstructors=reconstructors)
     return write_report(scores, out, notes=notes, reconstruction=recon, figure_rows=rows)

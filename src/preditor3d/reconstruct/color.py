@@ -69,9 +69,7 @@ def paint_surface(field: PatchedField, original: Field, views: Views, voxels: np
     voxel take their seen neighbours' colour, and so do unseen ones that every view shows changed (pixel
     colour differs from ``original_views``' by more than ``config.changed``, when given: what the
     original showed there is gone); other unseen ones keep the original's. Returns the flat indices of
-    the voxels coloured from a view. With ``original_views``, a seen voxel whose seeing views all show
-    an unchanged pixel there keeps the original's colour: repainting what did not change only adds
-    resampling noise (and would mark the surface as edited)."""
+    the voxels coloured from a view."""
     spec = field.spec
     voxels = np.asarray(voxels, dtype=np.int64)
     idx = np.stack(np.unravel_index(voxels, spec.shape), axis=1)
@@ -82,22 +80,12 @@ def paint_surface(field: PatchedField, original: Field, views: Views, voxels: np
     if len(vox) == 0:
         return vox
     pts, normal = surface_points(field, vox)
-    diff = None
-    if original_views is not None:
-        diff = np.abs(views.rgb - original_views.rgb).max(axis=-1) > config.changed
-        diff |= views.silhouette != original_views.silhouette
-    rgb, weight, changed_px = view_colors(field, views, pts, normal, config, diff)
+    rgb, weight = view_colors(field, views, pts, normal, config)
     total = weight.sum(axis=0)
     seen = total > 0
     patch = field.patch_color.reshape(-1, 3)
     out = np.einsum("np,npc->pc", weight[:, seen], rgb[:, seen]) / total[seen, None]
-    if changed_px is not None:  # seen only at unchanged pixels: the original's colour stays
-        same = ~((weight[:, seen] > 0) & changed_px[:, seen]).any(axis=0)
-        out[same] = patch[_local(spec, field.box, vox[seen][same])]
-        write = ~same
-    else:
-        write = np.ones(len(out), dtype=bool)
-    patch[_local(spec, field.box, vox[seen][write])] = out[write]
+    patch[_local(spec, field.box, vox[seen])] = out
     unseen = vox[~seen]
     if len(unseen) and seen.any():
         loc = _local(spec, field.box, unseen)
@@ -107,7 +95,9 @@ def paint_surface(field: PatchedField, original: Field, views: Views, voxels: np
         # voxel of the original surface keeps its colour (a neighbour may be another object's).
         fresh = (np.abs(before) >= original.trunc) | (
             np.isin(unseen, _as_flat(spec, changed)) & (np.abs(after - before) > spec.voxel_size))
-        if diff is not None:
+        if original_views is not None:
+            diff = np.abs(views.rgb - original_views.rgb).max(axis=-1) > config.changed
+            diff |= views.silhouette != original_views.silhouette
             proj = project(spec.flat_centers(unseen), views.rig)
             fresh |= proj.lookup(diff, fill=True).all(axis=0) & proj.inside.any(axis=0)
         unseen = unseen[fresh]
@@ -140,11 +130,9 @@ def surface_points(field: Field, vox: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 def view_colors(field: Field, views: Views, pts: np.ndarray, normal: np.ndarray,
-                config: ColorConfig = ColorConfig(), changed: np.ndarray | None = None
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Per view the bilinear colour (N,P,3) at each surface point, its weight (N,P) (0: the view does not
-    see the point; see the module docstring) and, given a per-pixel ``changed`` image (N,H,W), whether
-    any of the 2×2 pixels the colour reads changed (N,P; else None)."""
+                config: ColorConfig = ColorConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """Per view the bilinear colour (N,P,3) at each surface point and its weight (N,P) (0: the view does
+    not see the point; see the module docstring)."""
     rig = views.rig
     n, (h, w) = len(rig), rig.size
     depth = field_depth(field, rig)
@@ -152,7 +140,6 @@ def view_colors(field: Field, views: Views, pts: np.ndarray, normal: np.ndarray,
     sil = views.silhouette
     rgb = np.zeros((n, len(pts), 3), np.float32)
     weight = np.zeros((n, len(pts)), np.float32)
-    touched = None if changed is None else np.zeros((n, len(pts)), bool)
     for k, cam in enumerate(rig):
         uv, d = cam.project(pts)
         x, y = uv[:, 0] - 0.5, uv[:, 1] - 0.5  # pixel-centre coordinates
@@ -184,10 +171,7 @@ def view_colors(field: Field, views: Views, pts: np.ndarray, normal: np.ndarray,
              + (img[y0 + 1, x0] * (1 - fx)[:, None] + img[y0 + 1, x0 + 1] * fx[:, None]) * fy[:, None])
         rgb[k] = c
         weight[k] = np.where(on, facing ** 2 * fade[row, col], 0.0)
-        if touched is not None:
-            ck = changed[k]
-            touched[k] = ck[y0, x0] | ck[y0, x0 + 1] | ck[y0 + 1, x0] | ck[y0 + 1, x0 + 1]
-    return rgb, weight, touched
+    return rgb, weight
 
 
 def _slope_allowance(cam, d: np.ndarray) -> np.ndarray:
