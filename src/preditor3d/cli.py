@@ -167,10 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 "keep_original", "cache"])
     add_options(e, ExtractConfig, ["patch_colors", "seamless", "simplify",
                                    Opt("patch_faces", type=_int_range(4, 10 ** 8), metavar="N")])
-    e.add_argument("--weights-gtr", metavar="PATH", help="GTR's ckpt.pth (or its folder) from snap-research/gtr, "
-                   "for --reconstruct gtr (Snap Inc. Non-Commercial License: non-commercial research use only)")
-    e.add_argument("--gtr-refine", action="store_true", help="with --reconstruct gtr: GTR's per-object texture "
-                   "refinement (50 steps on the edited views)")
+    _add_gtr_options(e, "--reconstruct gtr")
     e.add_argument("--json", action="store_true", help="print a JSON summary with per-stage seconds")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -216,10 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--reconstruct", nargs="+", default=None, choices=("carve", "fit", "gtr"),
                    help="reconstruction backends compared on the add and replace cases (default: carve and "
                    "fit, and gtr when --weights-gtr is given)")
-    b.add_argument("--weights-gtr", metavar="PATH", help="GTR's ckpt.pth (or its folder) from snap-research/gtr, "
-                   "for the gtr backend (Snap Inc. Non-Commercial License: non-commercial research use only)")
-    b.add_argument("--gtr-refine", action="store_true", help="with the gtr backend: GTR's per-object texture "
-                   "refinement (50 steps on the edited views)")
+    _add_gtr_options(b, "the gtr backend")
     b.add_argument("--device", default="cpu", help="torch device of the gtr backend: cpu, cuda, cuda:N or mps")
     b.add_argument("--shapes", action=argparse.BooleanOptionalAction, default=None,
                    help="also compare them on curved shapes added to the bundled meshes (default: unless --quick)")
@@ -250,6 +244,15 @@ def build_parser() -> argparse.ArgumentParser:
     add_batch_parser(sub)
     add_serve_parser(sub, parents=(common,))
     return p
+
+
+def _add_gtr_options(parser: argparse.ArgumentParser, use: str) -> None:
+    """GTR's weights and texture refinement, for ``use`` (edit's ``--reconstruct gtr``, bench's backend)."""
+    parser.add_argument("--weights-gtr", metavar="PATH", help="GTR's ckpt.pth (or its folder) from "
+                        f"snap-research/gtr, for {use} (Snap Inc. Non-Commercial License: non-commercial research "
+                        "use only)")
+    parser.add_argument("--gtr-refine", action="store_true", help=f"with {use}: GTR's per-object texture "
+                        "refinement (50 steps on the edited views)")
 
 
 # ------------------------------------------------------------------------------------------ shared checks
@@ -536,7 +539,7 @@ def _cmd_eval(args) -> int:
 
 def _cmd_bench(args) -> int:
     from . import limits
-    from .evaluate.runner import BENCH_FILES, bench_command
+    from .evaluate.runner import BENCH_FILES, bench_command, bench_reconstructions
     from .safeio import iter_files, staged_folder
 
     for a in args.resolution:
@@ -546,7 +549,7 @@ def _cmd_bench(args) -> int:
         from .evaluate.clip import preflight as clip_preflight
 
         clip_preflight(args.clip_weights)  # asked for explicitly: a bad path is an error, not a note
-    reconstructions = args.reconstruct or ["carve", "fit"] + (["gtr"] if args.weights_gtr is not None else [])
+    reconstructions = bench_reconstructions(args.reconstruct, args.weights_gtr)
     if "gtr" in reconstructions:  # as edit: the weights are found and checked before anything is written
         from .devices import check_device
 

@@ -176,7 +176,33 @@ def _grow_masks(masks: np.ndarray | None, px: int) -> np.ndarray | None:
     """Each view's mask grown by ``px`` pixels (a (2px+1)² square, as ``px`` 8-neighbour dilations)."""
     if masks is None or px <= 0:
         return masks
-    return ndimage.maximum_filter(masks.view(np.uint8), size=(1, 2 * px + 1, 2 * px + 1), mode="constant").view(bool)
+    return footprint_max(masks, px)
+
+
+def footprint_max(images: np.ndarray, px: int, cval=0) -> np.ndarray:
+    """Each view's (N,H,W) maximum over the (2px+1)² square around every pixel (``cval`` off the image):
+    what a block whose pixels lie within ``px`` of its centre's can see at most. Bool images stay bool."""
+    return _footprint(ndimage.maximum_filter, images, px, cval)
+
+
+def footprint_min(images: np.ndarray, px: int, cval=1) -> np.ndarray:
+    """As :func:`footprint_max`, the minimum (``cval`` off the image)."""
+    return _footprint(ndimage.minimum_filter, images, px, cval)
+
+
+def _footprint(op, images: np.ndarray, px: int, cval) -> np.ndarray:
+    size = (1, 2 * px + 1, 2 * px + 1)
+    if images.dtype == bool:
+        return op(images.view(np.uint8), size=size, mode="constant", cval=int(cval)).view(bool)
+    return op(images, size=size, mode="constant", cval=cval)
+
+
+def block_sides(field: Field, bidx: np.ndarray, b: int) -> tuple[np.ndarray, np.ndarray]:
+    """For blocks (M,3, in blocks of b voxels): whether each holds a band voxel (:func:`band_blocks`), and
+    whether its first voxel is solid — the side of every voxel of a block off the band."""
+    band = band_blocks(field, b)[tuple(bidx.T)]
+    solid = field.sdf_at(np.ravel_multi_index(tuple((bidx * b).T), field.spec.shape)) < 0
+    return band, solid
 
 
 def hull_candidates(spec: GridSpec, rig: Rig, any_masks: np.ndarray | None = None,
@@ -222,7 +248,7 @@ def hull_candidates(spec: GridSpec, rig: Rig, any_masks: np.ndarray | None = Non
                                     rig, margin=rad_px)
         else:
             blocks = project(spec.lo + (bidx + 0.5) * bh, rig, margin=rad_px)
-        keep = _test(blocks, _grow_masks(any_masks, rad_px), _grow_masks(all_masks, rad_px))
+        keep = hull_test(blocks, _grow_masks(any_masks, rad_px), _grow_masks(all_masks, rad_px))
         if block_test is not None and b == sizes[-1] and keep.any():
             keep[keep] = block_test(bidx[keep], blocks.subset(keep), b, rad_px)
         bidx = bidx[keep]
@@ -249,7 +275,7 @@ def hull_candidates(spec: GridSpec, rig: Rig, any_masks: np.ndarray | None = Non
     def fine(sl: slice) -> None:
         f = flat[sl]
         proj = project_voxels(spec, f, rig)
-        ok = _test(proj, any_masks, all_masks)
+        ok = hull_test(proj, any_masks, all_masks)
         parts[sl.start // step] = (f[ok].astype(np.int64), proj.subset(ok) if return_projection else None)
 
     for_chunks(len(flat), fine, step=step)
@@ -318,7 +344,9 @@ def _block_maps(within: np.ndarray, sizes: list[int]) -> dict[int, np.ndarray]:
     return maps
 
 
-def _test(proj: Projection, any_masks: np.ndarray | None, all_masks: np.ndarray | None) -> np.ndarray:
+def hull_test(proj: Projection, any_masks: np.ndarray | None, all_masks: np.ndarray | None) -> np.ndarray:
+    """:func:`hull_candidates`' test of projected points: in some view's image, in ``any_masks`` in some
+    view and in ``all_masks`` in every view whose image they fall in."""
     ok = proj.inside.any(axis=0)
     if any_masks is not None:
         ok &= proj.lookup(any_masks, fill=False).any(axis=0)

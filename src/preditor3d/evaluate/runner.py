@@ -500,6 +500,14 @@ def usable_meshes(folder: Path) -> tuple[list[Path], list[str]]:
     return ok, notes
 
 
+def bench_reconstructions(reconstructions: Iterable[str] | None, weights_gtr: str | Path | None) -> list[str]:
+    """The backends ``bench`` compares: those asked for (each once), else :data:`RECONSTRUCTIONS` plus
+    ``gtr`` when its weights are given."""
+    if reconstructions is None:
+        reconstructions = RECONSTRUCTIONS + (("gtr",) if weights_gtr is not None else ())
+    return list(dict.fromkeys(reconstructions))
+
+
 def gtr_reconstructor(weights: str | Path | None = None, device: str = "cpu", refine_texture: bool = False):
     """The ``gtr`` backend with its weights loaded now (once for a whole bench, so that no case's seconds
     include the loading). Raises :class:`~preditor3d.weights.MissingWeightsError` or
@@ -543,9 +551,7 @@ def bench_command(out: Path, meshes_dir: str | Path | None = None, resolutions: 
             raise ValueError(f"resolution must be a whole number ≥ 16, got {a!r}")
     from ..reconstruct import RECONSTRUCTORS
 
-    if reconstructions is None:
-        reconstructions = RECONSTRUCTIONS + (("gtr",) if weights_gtr is not None else ())
-    reconstructions = list(dict.fromkeys(reconstructions))
+    reconstructions = bench_reconstructions(reconstructions, weights_gtr)
     known = tuple(dict.fromkeys(RECONSTRUCTORS.names + RECONSTRUCTION_CHOICES))
     for r in reconstructions:
         if r not in known:

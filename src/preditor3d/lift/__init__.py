@@ -18,8 +18,8 @@ from scipy import ndimage
 
 from ..cameras import Rig
 from ..types import Field, Mask3D, Regions2D
-from ..voxels import (band_blocks, depth_voxel, edited_box, field_depth, hull_candidates, project_voxels,
-                      visibility, within_band)
+from ..voxels import (block_sides, depth_voxel, edited_box, field_depth, footprint_max, footprint_min,
+                      hull_candidates, project_voxels, visibility, within_band)
 
 #: Depth tolerance for "this view sees this voxel", in voxels.
 VISIBILITY_TOL_VOXELS = 2.0
@@ -90,14 +90,11 @@ class _HiddenBlocks:
         if spec.resolution % b:  # partial blocks at the border: test every voxel
             return np.ones(len(bidx), dtype=bool)
         self.b = b
-        size = (1, 2 * rad_px + 1, 2 * rad_px + 1)
-        solid = ~band_blocks(field, b)[tuple(bidx.T)] & (field.sdf_at(np.ravel_multi_index(tuple((bidx * b).T), spec.shape)) < 0)
-        in_mask = blocks.lookup(ndimage.minimum_filter(self.regions.view(np.uint8), size=size, mode="constant",
-                                                       cval=1), fill=np.uint8(1)).astype(bool)
-        any_mask = blocks.lookup(ndimage.maximum_filter(self.regions.view(np.uint8), size=size, mode="constant",
-                                                        cval=0), fill=np.uint8(0)).astype(bool)
-        d_max = blocks.lookup(ndimage.maximum_filter(self.depth, size=size, mode="constant", cval=-np.inf),
-                              fill=-np.inf)
+        band, solid = block_sides(field, bidx, b)
+        solid &= ~band
+        in_mask = blocks.lookup(footprint_min(self.regions, rad_px), fill=True)
+        any_mask = blocks.lookup(footprint_max(self.regions, rad_px), fill=False)
+        d_max = blocks.lookup(footprint_max(self.depth, rad_px, cval=-np.inf), fill=-np.inf)
         on = blocks.inside
         hidden = (~on | (blocks.depth - np.sqrt(3) / 2 * b * spec.voxel_size > d_max + self.tol)).all(axis=0)
         h, w = self.regions.shape[1:]

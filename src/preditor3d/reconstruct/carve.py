@@ -30,8 +30,8 @@ from scipy import ndimage
 
 from .._parallel import threads
 from ..types import Field, GridSpec, PatchedField, UserMasks, Views, owned
-from ..voxels import (Projection, band_blocks, depth_voxel, field_depth, hull_candidates, mark_edited, project,
-                      project_voxels, visibility)
+from ..voxels import (Projection, block_sides, depth_voxel, field_depth, footprint_max, footprint_min,
+                      hull_candidates, hull_test, mark_edited, project, project_voxels, visibility)
 from .color import ColorConfig, paint_surface
 
 
@@ -239,10 +239,7 @@ def in_touch(spec: GridSpec, rig, flat: np.ndarray, masks: np.ndarray, silhouett
     if len(flat) == 0:
         return np.zeros(0, dtype=bool)
     proj = project_voxels(spec, flat, rig)
-    inmask = proj.lookup(masks, fill=False)
-    hull = proj.inside.any(axis=0) & inmask.any(axis=0)
-    hull &= (proj.lookup(masks | silhouettes, fill=False) | ~proj.inside).all(axis=0)
-    return hull & _touches(proj, masks, depth_o, tol)
+    return hull_test(proj, masks, masks | silhouettes) & _touches(proj, masks, depth_o, tol)
 
 
 def inert_test(original: Field, silhouette_e: np.ndarray, changed_px: np.ndarray, grown_px: np.ndarray,
@@ -257,29 +254,18 @@ def inert_test(original: Field, silhouette_e: np.ndarray, changed_px: np.ndarray
     an empty block sees no new silhouette, or is never in front of the original surface at a changed
     pixel (rule 3). Conservative: an inert voxel would pass the rules unchanged."""
     spec = original.spec
-    filtered: dict[int, tuple[np.ndarray, ...]] = {}
-
-    def footprints(rad_px: int) -> tuple[np.ndarray, ...]:  # per-pixel min / max over each footprint
-        hit = filtered.get(rad_px)
-        if hit is None:
-            size = (1, 2 * rad_px + 1, 2 * rad_px + 1)
-            lo = lambda m: ndimage.minimum_filter(m.view(np.uint8), size=size, mode="constant", cval=1)
-            hi = lambda m: ndimage.maximum_filter(m.view(np.uint8), size=size, mode="constant", cval=0)
-            hit = filtered[rad_px] = (lo(silhouette_e), lo(changed_px), hi(changed_px), hi(grown_px),
-                                      ndimage.maximum_filter(depth_o, size=size, mode="constant", cval=-np.inf))
-        return hit
 
     def test(bidx: np.ndarray, blocks: Projection, b: int, rad_px: int) -> np.ndarray:
-        band = band_blocks(original, b)[tuple(bidx.T)]
-        solid = original.sdf_at(np.ravel_multi_index(tuple((bidx * b).T), spec.shape)) < 0  # the side of a block off the band (its first voxel's)
-        cover_all, changed_all, changed_any, grown_any, d_max = (
-            blocks.lookup(img, fill=img.dtype.type(0)) for img in footprints(rad_px))
+        band, solid = block_sides(original, bidx, b)
+        # the footprint's min / max of each image at every block (values off the image are masked by ``on``)
+        cover_all, changed_all = (blocks.lookup(footprint_min(m, rad_px), fill=False) for m in (silhouette_e, changed_px))
+        changed_any, grown_any = (blocks.lookup(footprint_max(m, rad_px), fill=False) for m in (changed_px, grown_px))
+        d_max = blocks.lookup(footprint_max(depth_o, rad_px, cval=-np.inf), fill=-np.inf)
         z_min = blocks.depth - np.sqrt(3) / 2 * b * spec.voxel_size
         on = blocks.inside
         never_front = ~on | (z_min >= d_max - tol)
-        solid_inert = (~on | (cover_all.astype(bool) & (changed_all.astype(bool) | never_front))).all(axis=0)
-        empty_inert = ~(on & grown_any.astype(bool)).any(axis=0) | (~on | ~changed_any.astype(bool)
-                                                                     | never_front).all(axis=0)
+        solid_inert = (~on | (cover_all & (changed_all | never_front))).all(axis=0)
+        empty_inert = ~(on & grown_any).any(axis=0) | (~on | ~changed_any | never_front).all(axis=0)
         return band | ~np.where(solid, solid_inert, empty_inert)
 
     return test
