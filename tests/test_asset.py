@@ -408,3 +408,34 @@ def test_skinned_parts_load_where_their_skin_puts_them_at_rest():
         assert min(np.abs(m.vertices - part.vertices).max() for m in same) < 1e-6
         node_placed = raw.geometry[raw.graph[name][1]].copy().apply_transform(raw.graph[name][0])
         assert np.abs(node_placed.vertices - part.vertices).max() > 0.1  # where trimesh alone puts it
+
+
+def test_vertex_colours_next_to_a_material_survive_loading(tmp_path):
+    """A glTF primitive with COLOR_0 and a PBR material (how the patch is written) reads back with its
+    vertex colours (trimesh's copy of a textured visual drops them)."""
+    import pygltflib
+
+    pos = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float32)
+    idx = np.array([0, 1, 2, 0, 2, 3, 0, 3, 1, 1, 3, 2], np.uint16)
+    col = np.tile(np.array([[1.0, 0.2, 0.0, 1.0]], np.float32), (4, 1))  # linear orange
+    blob = pos.tobytes() + col.tobytes() + idx.tobytes()
+    g = pygltflib.GLTF2(
+        scene=0, scenes=[pygltflib.Scene(nodes=[0])], nodes=[pygltflib.Node(mesh=0, name="tet")],
+        meshes=[pygltflib.Mesh(primitives=[pygltflib.Primitive(
+            attributes=pygltflib.Attributes(POSITION=0, COLOR_0=1), indices=2, material=0)])],
+        materials=[pygltflib.Material(pbrMetallicRoughness=pygltflib.PbrMetallicRoughness(
+            baseColorFactor=[1, 1, 1, 1], metallicFactor=0.0, roughnessFactor=1.0))],
+        buffers=[pygltflib.Buffer(byteLength=len(blob))],
+        bufferViews=[pygltflib.BufferView(buffer=0, byteOffset=0, byteLength=48),
+                     pygltflib.BufferView(buffer=0, byteOffset=48, byteLength=64),
+                     pygltflib.BufferView(buffer=0, byteOffset=112, byteLength=24)],
+        accessors=[pygltflib.Accessor(bufferView=0, componentType=5126, count=4, type="VEC3",
+                                      min=[0, 0, 0], max=[1, 1, 1]),
+                   pygltflib.Accessor(bufferView=1, componentType=5126, count=4, type="VEC4"),
+                   pygltflib.Accessor(bufferView=2, componentType=5123, count=12, type="SCALAR")])
+    g.set_binary_blob(blob)
+    path = tmp_path / "tet.glb"
+    g.save_binary(str(path))
+    asset = load_asset(path)
+    rgb = asset.sample_color(np.arange(4), np.full((4, 3), 1 / 3))
+    np.testing.assert_allclose(rgb, np.tile(linear_to_srgb(np.array([1.0, 0.2, 0.0])), (4, 1)), atol=2e-3)

@@ -157,6 +157,19 @@ def _part_colors(mesh: trimesh.Trimesh, gltf: bool) -> tuple[np.ndarray, np.ndar
     return np.broadcast_to(srgb_to_linear(np.float32(DEFAULT_ALBEDO)), (nf, 3, 3)), no_uv, None
 
 
+def copy_mesh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """``mesh.copy()`` that keeps the visual's per-vertex attributes: trimesh's copy of a textured visual
+    drops them, and a glTF primitive's COLOR_0 next to a material lives there (so a patch written with
+    vertex colours and a PBR material would read back white)."""
+    out = mesh.copy()
+    attrs = getattr(mesh.visual, "vertex_attributes", None)
+    if attrs is not None and hasattr(out.visual, "vertex_attributes"):
+        for key in attrs.keys():
+            if key not in out.visual.vertex_attributes:
+                out.visual.vertex_attributes[key] = np.array(attrs[key], copy=True)
+    return out
+
+
 def flatten_parts(scene: trimesh.Scene) -> list[Part]:
     """One :class:`Part` per node holding geometry, with the node's world transform applied."""
     parts = []
@@ -165,7 +178,7 @@ def flatten_parts(scene: trimesh.Scene) -> list[Part]:
         geom = scene.geometry.get(geom_name)
         if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
             continue
-        mesh = geom.copy()
+        mesh = copy_mesh(geom)
         mesh.apply_transform(transform)
         parts.append(Part(str(node), mesh))
     return parts

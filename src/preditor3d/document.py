@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .asset import Asset, MeshError, linear_to_srgb, srgb_to_linear  # noqa: F401 - linear_to_srgb for users
+from .asset import Asset, MeshError, copy_mesh, linear_to_srgb, srgb_to_linear  # noqa: F401 - linear_to_srgb for users
 
 GLTF_SUFFIXES = (".glb", ".gltf")
 _DTYPE = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
@@ -769,7 +769,7 @@ def rest_pose_parts(path: Path, parts: list) -> list:
         v = doc.read(prim.attributes.POSITION).astype(np.float64)
         m = skin_matrices(doc, src.node, prim, world)
         posed = np.einsum("vij,vj->vi", m[:, :3, :3], v) + m[:, :3, 3]
-        mesh = parts[k].mesh.copy()
+        mesh = copy_mesh(parts[k].mesh)
         mesh.vertices = posed
         out[k] = Part(parts[k].name, mesh)
     return out
