@@ -115,3 +115,28 @@ def test_commit_twice_is_harmless(tmp_path):
         st.path("a").write_bytes(b"a")
         assert [p.name for p in st.commit()] == ["a"]
     assert listing(tmp_path) == ["o", "o/a"]
+
+
+
+def test_a_ctrl_c_python_cannot_raise_is_remembered_quietly(monkeypatch):
+    """A signal landing in a callback (as in an import lock's during start-up) cannot propagate: Python
+    hands it to ``sys.unraisablehook``. Ours drops our remembered Ctrl-C (the next check raises it) and
+    passes everything else to the hook it replaced."""
+    import signal
+    import types
+
+    from preditor3d import _signals
+
+    passed = []
+    monkeypatch.setattr(_signals, "_previous_unraisable", passed.append)
+    monkeypatch.setattr(_signals, "_received", [])
+    other = types.SimpleNamespace(exc_value=ValueError("not ours"))
+    _signals._unraisable(other)
+    stray = types.SimpleNamespace(exc_value=KeyboardInterrupt())
+    _signals._unraisable(stray)  # no signal of ours yet: someone else's, reported
+    assert passed == [other, stray]
+    _signals._received.append(signal.SIGINT)
+    _signals._unraisable(stray)
+    assert passed == [other, stray]
+    with pytest.raises(KeyboardInterrupt):
+        _signals.check_interrupted()

@@ -9,9 +9,11 @@ which Python's default handler still runs is as short as it can be.
 from __future__ import annotations
 
 import signal
+import sys
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 _received: list[int] = []
+_previous_unraisable = sys.unraisablehook
 
 
 def _on_signal(signum, frame) -> None:  # noqa: ARG001 - signal handler signature
@@ -20,10 +22,24 @@ def _on_signal(signum, frame) -> None:  # noqa: ARG001 - signal handler signatur
         raise KeyboardInterrupt
 
 
+def _unraisable(info) -> None:
+    """Python's report of an exception it could not raise, quiet for our own Ctrl-C: a signal that lands
+    in a callback (a weakref's, an import lock's, during start-up) cannot propagate from there, but it is
+    remembered and :func:`check_interrupted` raises it at the next check; a traceback there would only
+    break the one-line message."""
+    if isinstance(info.exc_value, KeyboardInterrupt) and _received:
+        return
+    _previous_unraisable(info)
+
+
 def install_signal_handlers() -> None:
-    """Ctrl-C and SIGTERM raise ``KeyboardInterrupt`` and are remembered even if something swallows it."""
+    """Ctrl-C and SIGTERM raise ``KeyboardInterrupt`` and are remembered even if something swallows it
+    (or Python cannot raise it where it lands)."""
+    global _previous_unraisable
     for s in SIGNALS:
         signal.signal(s, _on_signal)
+    if sys.unraisablehook is not _unraisable:
+        _previous_unraisable, sys.unraisablehook = sys.unraisablehook, _unraisable
 
 
 def interrupted_by() -> int | None:
