@@ -4,8 +4,9 @@
 1. **Reconstruction**: every add and replace case of the ground-truth set (preditor3d.gtedit.make_cases)
    and curved shapes (sphere, cylinder, cone, torus) added on top of bundled meshes
    (preditor3d.gtedit.shapes) run through the pipeline with the true 2D regions and each backend; per case
-   the in-region symmetric Chamfer to the ground-truth edited mesh (×10³ of the object's size; also
-   against the truth's outer surface), the region's IoU on novel views between the editing views
+   the in-region symmetric Chamfer to the ground-truth edited mesh (×10³ of the object's size; all of its
+   faces, and its outer surface only: faces buried in it, e.g. a cone's base sunk into the body, no view
+   sees and no field holds; the targets are judged on the outer surface), the region's IoU on novel views between the editing views
    (azimuth 45/135/225/315°) and from above (elevation 60–85°), and the reconstruction's seconds.
    Targets (issue 10): fit's Chamfer ≤ 0.6× carve's, its IoU above carve's, ≤ 20 s at A = 128.
 2. **Colour spill**: a spider (body, eight thin legs) with a cylinder added just in front of a leg; leg
@@ -148,14 +149,15 @@ def main(argv: list[str] | None = None) -> int:
     print(reconstruction_table(scores))
     carve = {s.case: s for s in scores if s.reconstruct == "carve"}
     fit = [s for s in scores if s.reconstruct == "fit"]
-    ok_cd = sum(s.chamfer_inside_gt_e3 <= 0.6 * carve[s.case].chamfer_inside_gt_e3 for s in fit)
+    ok_cd = sum(s.chamfer_inside_outer_e3 <= 0.6 * carve[s.case].chamfer_inside_outer_e3 for s in fit)
     ok_iou = sum(s.iou_between > carve[s.case].iou_between and s.iou_above > carve[s.case].iou_above for s in fit)
     for group, pick in (("add/replace (standard set)", lambda s: "-add-" not in s.case),
                         ("curved shapes added", lambda s: "-add-" in s.case), ("all", lambda s: True)):
         g = [s for s in fit if pick(s)]
         if not g:
             continue
-        ratio = np.mean([s.chamfer_inside_gt_e3 for s in g]) / np.mean([carve[s.case].chamfer_inside_gt_e3 for s in g])
+        ratio = (np.mean([s.chamfer_inside_outer_e3 for s in g])
+                 / np.mean([carve[s.case].chamfer_inside_outer_e3 for s in g]))
         print(f"\n{group}: mean CD fit/carve = {ratio:.2f} (target ≤ 0.6); "
               f"IoU between {np.mean([s.iou_between for s in g]):.3f} vs {np.mean([carve[s.case].iou_between for s in g]):.3f}, "
               f"above {np.mean([s.iou_above for s in g]):.3f} vs {np.mean([carve[s.case].iou_above for s in g]):.3f}; "

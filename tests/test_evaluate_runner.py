@@ -131,3 +131,33 @@ def test_reconstruction_bench_scores_a_ready_made_gtr_on_every_case(tmp_path):
                                         g.iou_above, g.seconds_reconstruct))
     assert 0 <= g.iou_between <= 1 and 0 <= g.iou_above <= 1 and g.chamfer_inside_gt_e3 >= 0
     assert f"| {case.dir.name} | gtr |" in reconstruction_table(recon)
+
+
+def test_outer_samples_leave_out_faces_buried_in_the_truth():
+    """A ball sunk halfway into a box: the samples of its buried half (and of the box's top under it) are
+    no outer surface; every sample more than 2 voxels outside the other part is kept."""
+    import trimesh
+
+    from preditor3d.asset import Part, asset_from_parts
+    from preditor3d.evaluate.runner import outer_samples
+
+    box = trimesh.creation.box(extents=[0.8, 0.4, 0.8])
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.2)
+    ball.apply_translation([0, 0.2, 0])  # centre on the box's top face
+    truth = asset_from_parts([Part("box", box), Part("ball", ball)])
+    pts = surface_samples(truth, n=6000, seed=0)[0]
+    spec = GridSpec.unit(64)
+    kept = outer_samples({"truth": truth, "s_t": (pts, None)}, spec)
+    h = spec.voxel_size
+    centre, rim = truth.frame.to_unit(np.array([[0, 0.2, 0], [0.2, 0.2, 0]]))
+    top, r_ball = centre[1], np.linalg.norm(rim - centre)
+    in_box = pts[:, 1] < top - 2 * h
+    on_ball = np.abs(np.linalg.norm(pts - centre, axis=1) - r_ball) < 0.3 * h
+    buried = on_ball & in_box
+    under_ball = (np.abs(pts[:, 1] - top) < 1e-6) & (np.linalg.norm(pts - centre, axis=1) < r_ball - 2 * h)
+    assert buried.sum() > 100 and under_ball.sum() > 20
+    kept_set = {tuple(p) for p in kept}
+    flags = np.array([tuple(p) in kept_set for p in pts])
+    assert not flags[buried].any() and not flags[under_ball].any()
+    clear = (on_ball & (pts[:, 1] > top + 2 * h)) | (~on_ball & (np.linalg.norm(pts - centre, axis=1) > r_ball + 2 * h))
+    assert flags[clear].all()

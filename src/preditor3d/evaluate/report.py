@@ -222,8 +222,9 @@ def _plots(scores: list[CaseScore], out: Path) -> dict[str, Path]:
 # ------------------------------------------------------------------ reconstruction and lifting
 RECON_CONVENTION = ("Each add / replace case (and curved shapes added to bundled meshes) runs through the pipeline "
                     "with the true 2D regions and each reconstruction backend. CD inside: as above, against the "
-                    "ground-truth edited mesh (outer surface: its samples within half a voxel of its field's "
-                    "zero level, buried faces left out). IoU: pixels whose visible surface lies in the "
+                    "ground-truth edited mesh (outer surface: its samples with the truth's outside within "
+                    "1.5 voxels, so faces buried in the mesh, which no view sees, are left out; the means and "
+                    "ratios are of this one). IoU: pixels whose visible surface lies in the "
                     "region (dilated by 5 voxels), output vs ground truth, mean over novel views between the "
                     "editing views (azimuth 45/135/225/315°, elevation 15°) and from above (elevation 60°, "
                     "60°, 85°). Seconds: the reconstruction stage alone. Backends: carve (silhouette carving), fit "
@@ -247,17 +248,17 @@ def reconstruction_table(scores: list[ReconScore]) -> str:
                      f"{s.iou_between:.3f} | {s.iou_above:.3f} | {s.seconds_reconstruct:.2f} |")
     backends = list(dict.fromkeys(s.reconstruct for s in scores))
     base = {s.case: s for s in scores if s.reconstruct == backends[0]}
-    lines += ["", f"| reconstruct | mean CD inside ×10³ | mean CD ratio to {backends[0]} | mean IoU between | "
+    lines += ["", f"| reconstruct | mean CD to outer surface ×10³ | mean CD ratio to {backends[0]} | mean IoU between | "
                   "mean IoU above | cases with both IoUs above it | mean seconds |",
               "| --- | --- | --- | --- | --- | --- | --- |"]
     for b in backends:
         group = [s for s in scores if s.reconstruct == b]
-        ratio = [s.chamfer_inside_gt_e3 / base[s.case].chamfer_inside_gt_e3 for s in group
-                 if s.case in base and base[s.case].chamfer_inside_gt_e3 > 0]
+        ratio = [s.chamfer_inside_outer_e3 / base[s.case].chamfer_inside_outer_e3 for s in group
+                 if s.case in base and base[s.case].chamfer_inside_outer_e3 > 0]
         better = sum(1 for s in group if s.case in base and s.iou_between > base[s.case].iou_between
                      and s.iou_above > base[s.case].iou_above)
         wins = "—" if b == backends[0] else f"{better}/{len(group)}"
-        lines.append(f"| {b} | {np.mean([g.chamfer_inside_gt_e3 for g in group]):.2f} | "
+        lines.append(f"| {b} | {np.mean([g.chamfer_inside_outer_e3 for g in group]):.2f} | "
                      f"{np.mean(ratio) if ratio else float('nan'):.2f} | {np.mean([g.iou_between for g in group]):.3f} | "
                      f"{np.mean([g.iou_above for g in group]):.3f} | {wins} | "
                      f"{np.mean([g.seconds_reconstruct for g in group]):.2f} |")

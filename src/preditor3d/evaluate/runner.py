@@ -334,9 +334,18 @@ def region_view_iou(out_views: Views, truth_views: Views, region: Region) -> np.
     return np.where(union > 0, inter / np.maximum(union, 1), 1.0)
 
 
-def outer_samples(refs: dict[str, Any], spec) -> np.ndarray:
-    """The ground truth's surface samples that lie on its outer surface (within half a voxel of its field's
-    zero level): faces buried inside the mesh, which no field reproduces, are left out."""
+#: Offsets (unit vectors: the 6 axes and the 8 diagonals) along which :func:`outer_samples` looks for
+#: the outside of the ground truth.
+_OUTER_DIRECTIONS = np.concatenate([np.eye(3), -np.eye(3), np.array(np.meshgrid(*[[-1, 1]] * 3)).reshape(3, -1).T
+                                    / np.sqrt(3)])
+
+
+def outer_samples(refs: dict[str, Any], spec, reach: float = 1.5) -> np.ndarray:
+    """The ground truth's surface samples that lie on its outer surface: those with the outside of the
+    truth (its field more than a quarter voxel out) within ``reach`` voxels in one of 14 directions.
+    Faces buried in the mesh (a part's base sunk into the body it is added to, a replaced part's inner shell) are left out: no
+    view sees them and no field can hold them, so they are no reconstruction's error. (A test on the
+    field's value alone keeps them: its magnitude is the distance to the nearest face, buried or not.)"""
     from ..fields.cache import cached_field
     from ..fields.grid import trilinear
 
@@ -344,7 +353,10 @@ def outer_samples(refs: dict[str, Any], spec) -> np.ndarray:
     if key not in refs:
         gt = cached_field(refs["truth"], spec)
         pts = refs["s_t"][0]
-        refs[key] = pts[np.abs(trilinear(gt.sdf, spec, pts)) < 0.5 * spec.voxel_size]
+        probe = pts[:, None, :] + reach * spec.voxel_size * _OUTER_DIRECTIONS[None]
+        # clearly outside (a probe that slides along a face reads ±0)
+        outside = trilinear(gt.sdf, spec, probe.reshape(-1, 3)).reshape(len(pts), -1) > 0.25 * spec.voxel_size
+        refs[key] = pts[outside.any(axis=1)]
     return refs[key]
 
 
