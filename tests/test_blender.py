@@ -40,10 +40,13 @@ SCRIPT = textwrap.dedent('''
                 d["vertices"] = len(o.data.vertices)
                 keys = o.data.shape_keys
                 d["shape_keys"] = [k.name for k in keys.key_blocks] if keys else []
+                anim = keys.animation_data if keys else None
+                d["shape_key_action"] = anim.action.name if anim and anim.action else None
                 d["images"] = sorted({n.image.name for s in o.material_slots if s.material and s.material.node_tree
                                       for n in s.material.node_tree.nodes if n.type == "TEX_IMAGE" and n.image})
             if o.type == "ARMATURE":
                 d["bones"] = [b.name for b in o.data.bones]
+            d["parent"] = o.parent.name if o.parent else None
             objs[o.name] = d
         out[path] = {"objects": objs, "actions": sorted(a.name for a in bpy.data.actions)}
     print("RESULT" + json.dumps(out))
@@ -84,13 +87,14 @@ def test_the_edited_robot_opens_in_blender_rigged_and_animated(tmp_path):
     arm = [k for k, v in after["objects"].items() if v["type"] == "ARMATURE"]
     assert len(arm) == 1 and len(after["actions"]) == len(before["actions"]) == 14
     patch = after["objects"][PATCH_NODE]
-    # the edited part: all its triangles, its own textured material, weighted to the armature's bones
+    # the edited part: all its triangles, its own textured material, hung where the head's parts hang
+    # (under the node that the Head bone carries), so it turns with the bone as they do
     assert patch["triangles"] == len(meshes.patch.faces)
     assert patch["materials"] == ["preditor3d_edited_region"] and patch["images"]
-    assert patch["armatures"] == arm and patch["groups"]
-    assert set(patch["groups"]) <= set(after["objects"][arm[0]]["bones"])
-    assert patch["weighted"] == patch["vertices"]
+    assert patch["parent"] == after["objects"]["Head_3"]["parent"] == "Head_1"
+    assert after["objects"]["Head_1"]["parent"] == arm[0]
     assert patch["shape_keys"] == ["Basis", "Angry", "Surprised", "Sad"]  # the face's shape keys move it too
+    assert patch["shape_key_action"] is not None  # and the face's clips play them
     # the parts the cut touched have the triangles the document holds; the rest are as before
     doc = read_document(out)
     for k in meshes.cuts:
@@ -108,6 +112,20 @@ def test_the_edited_robot_opens_in_blender_rigged_and_animated(tmp_path):
         # matrix for a bone would move the bone's children)
         lo, hi = np.array(got["bounds"])
         assert (lo >= np.array(obj["bounds"][0]) - tol).all() and (hi <= np.array(obj["bounds"][1]) + tol).all(), name
+
+
+def test_an_edited_skinned_part_opens_in_blender_weighted_to_the_armature(tmp_path):
+    """The robot's hand is skinned: its patch gets a skin of its own on the same bones, and Blender binds
+    every patch vertex to the armature with the hand's bones."""
+    asset, meshes = notch_edit(ROBOT, "HandR_1", resolution=64, size=6, on_surface=True)
+    out = write_result(asset, meshes, tmp_path / "robot-hand.glb")[0]
+    after = blender_import(out)[str(out)]
+    arm = [k for k, v in after["objects"].items() if v["type"] == "ARMATURE"]
+    patch = after["objects"][PATCH_NODE]
+    assert len(arm) == 1 and len(after["actions"]) == 14
+    assert patch["armatures"] == arm and patch["groups"]
+    assert set(patch["groups"]) <= set(after["objects"][arm[0]]["bones"])
+    assert patch["weighted"] == patch["vertices"] > 0
 
 
 def test_the_edited_character_opens_in_blender_with_its_materials(tmp_path):

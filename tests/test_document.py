@@ -5,6 +5,8 @@ targets and materials; the patch moves with the rig; OBJ/PLY inputs are written 
 from __future__ import annotations
 
 import copy
+import json
+import struct
 
 import numpy as np
 import pytest
@@ -99,13 +101,22 @@ def test_the_robot_keeps_its_rig_animations_and_untouched_data(robot_head):
     assert [p.name for p in written] == ["robot-edited.glb"]
     before, after = read_document(ROBOT), read_document(written[0])
     g0, g1 = before.gltf, after.gltf
-    assert len(g1.skins) == len(g0.skins) + 1 == 5 and len(g1.animations) == len(g0.animations) == 14
+    assert len(g1.skins) == len(g0.skins) == 4 and len(g1.animations) == len(g0.animations) == 14
     assert len(g1.nodes) == len(g0.nodes) + 1 and g1.nodes[-1].name == PATCH_NODE
+    patch = len(g1.nodes) - 1
+    heads = {i for i, n in enumerate(g0.nodes) if n.name.startswith("Head_") and n.mesh is not None}
     for a0, a1 in zip(g0.animations, g1.animations):
-        assert a0.name == a1.name and len(a0.channels) == len(a1.channels)
+        # one channel more: the face's shape-key clip plays the patch's shape keys, with the same sampler
+        assert a0.name == a1.name and len(a1.channels) == len(a0.channels) + 1
+        new = a1.channels[-1]
+        olds = {c.sampler for c in a0.channels if c.target.node in heads and c.target.path == "weights"}
+        assert (new.target.node, new.target.path) == (patch, "weights") and new.sampler in olds
     for n0, n1 in zip(g0.nodes, g1.nodes):
+        # the patch hangs beside the head's parts, under their own parent; nothing else moves
+        children = [c for c in (n1.children or []) if c != patch] or n0.children
         assert (n0.name, n0.children, n0.translation, n0.rotation, n0.scale, n0.skin, n0.extras) == \
-               (n1.name, n1.children, n1.translation, n1.rotation, n1.scale, n1.skin, n1.extras)
+               (n1.name, children, n1.translation, n1.rotation, n1.scale, n1.skin, n1.extras)
+    assert [n.name for n in g1.nodes if patch in (n.children or [])] == ["Head_1"]
     assert len(g1.materials) == len(g0.materials) + 1
     touched = {part_sources(asset, before)[k].node for k in meshes.cuts}
     assert touched and touched <= {n for n, node in enumerate(g0.nodes) if node.name.startswith("Head_")}
@@ -148,24 +159,29 @@ def test_cut_primitives_keep_their_triangles_bit_for_bit(robot_head):
 
 
 def test_the_patch_moves_with_the_bone_that_carries_the_head(robot_head):
+    """The head's parts are rigid children of one node under the Head bone: the patch is their sibling
+    (no skin of its own), so it turns exactly as they do."""
     asset, meshes, written = robot_head
     doc = read_document(written[0])
     g = doc.gltf
     patch_node = len(g.nodes) - 1
-    skin = g.skins[g.nodes[patch_node].skin]
-    assert [g.nodes[j].name for j in skin.joints] == ["Head"]
+    assert g.nodes[patch_node].skin is None and len(g.skins) == 4
+    local = doc.read(g.meshes[g.nodes[patch_node].mesh].primitives[0].attributes.POSITION).astype(np.float64)
     rest = world_matrices(g)
-    n = len(meshes.patch.vertices)  # (copies where differently moving faces meet come after these)
-    np.testing.assert_allclose(skinned(doc, patch_node, rest)[:n], meshes.patch.vertices, atol=2e-6)
-    # turn the head: the seam (copies of kept vertices of parts under "Head") follows those parts exactly
+    n = len(meshes.patch.vertices)
+
+    def placed(world):
+        m = world[patch_node]
+        return (local @ m[:3, :3].T + m[:3, 3])[:n]
+
+    np.testing.assert_allclose(placed(rest), meshes.patch.vertices, atol=2e-6)
+    # turn the head: the patch follows the parts under "Head" exactly
     moved = posed(g, "Head")
     head4 = next(i for i, n in enumerate(g.nodes) if n.name == "Head_4")
     expected = (moved[head4] @ np.linalg.inv(rest[head4]) @ np.c_[meshes.patch.vertices, np.ones(len(meshes.patch.vertices))].T).T[:, :3]
-    got = skinned(doc, patch_node, moved)[:n]
-    seam = meshes.patch.seam
-    assert seam.sum() > 10
-    np.testing.assert_allclose(got, expected, atol=2e-6)
-    assert np.abs(got - meshes.patch.vertices).max() > 1e-3  # it really moved
+    assert meshes.patch.seam.sum() > 10
+    np.testing.assert_allclose(placed(moved), expected, atol=2e-6)
+    assert np.abs(placed(moved) - meshes.patch.vertices).max() > 1e-3  # it really moved
 
 
 def test_a_skinned_part_gives_its_joints_and_weights_to_the_patch(robot_hand):
@@ -270,9 +286,10 @@ def test_bad_outputs_are_refused_in_one_line_and_write_nothing(tmp_path):
 
 
 # ------------------------------------------------------------------------------------- morph targets
-def morph_document(path):
+def morph_document(path, animated: bool = False):
     """A still glTF of two spheres, each mesh with 2 named morph targets (POSITION + NORMAL, POSITION only):
-    "Shape" under a rotated, non-uniformly scaled node, "Other" (untouched by the edit) off to the side."""
+    "Shape" under a rotated, non-uniformly scaled node, "Other" (untouched by the edit) off to the side.
+    ``animated``: the nodes carry their own weights (``node.weights``) and a clip plays Shape's."""
     import pygltflib
 
     ball = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
@@ -287,9 +304,9 @@ def morph_document(path):
         blob.extend(arr.astype(arr.dtype).tobytes())
         blob.extend(b"\0" * ((-len(blob)) % 4))
         acc = pygltflib.Accessor(bufferView=len(views) - 1, componentType=5123 if scalar else 5126, count=len(arr),
-                                 type="SCALAR" if scalar else "VEC3")
+                                 type="SCALAR" if scalar or arr.ndim == 1 else "VEC3")
         if bounds:
-            acc.min, acc.max = arr.min(axis=0).tolist(), arr.max(axis=0).tolist()
+            acc.min, acc.max = np.atleast_1d(arr.min(axis=0)).tolist(), np.atleast_1d(arr.max(axis=0)).tolist()
         accessors.append(acc)
         return len(accessors) - 1
 
@@ -308,11 +325,27 @@ def morph_document(path):
     nodes = [pygltflib.Node(name="Shape", mesh=0, rotation=[0.0, 0.0, float(np.sin(0.3)), float(np.cos(0.3))],
                             scale=[2.0, 1.0, 1.5]),
              pygltflib.Node(name="Other", mesh=1, translation=[4.0, 0.0, 0.0])]
+    animations = []
+    if animated:
+        times = add(np.array([0.0, 1.0], np.float32), None, bounds=True)
+        values = add(np.array([0.25, 0.0, 1.0, 0.5], np.float32), None)
+        animations.append(pygltflib.Animation(name="Breathe", samplers=[pygltflib.AnimationSampler(
+            input=times, output=values, interpolation="LINEAR")], channels=[pygltflib.AnimationChannel(
+                sampler=0, target=pygltflib.AnimationChannelTarget(node=0, path="weights"))]))
     gltf = pygltflib.GLTF2(asset=pygltflib.Asset(version="2.0"), scene=0, scenes=[pygltflib.Scene(nodes=[0, 1])],
-                           nodes=nodes, meshes=meshes, accessors=accessors, bufferViews=views,
+                           nodes=nodes, meshes=meshes, accessors=accessors, bufferViews=views, animations=animations,
                            buffers=[pygltflib.Buffer(byteLength=len(blob))])
     gltf.set_binary_blob(bytes(blob))
     gltf.save_binary(str(path))
+    if animated:  # pygltflib's Node has no ``weights``: written into the JSON chunk by hand
+        data = path.read_bytes()
+        n = struct.unpack_from("<I", data, 12)[0]
+        doc = json.loads(data[20:20 + n])
+        doc["nodes"][0]["weights"], doc["nodes"][1]["weights"] = [0.75, 0.125], [0.5, 0.5]
+        text = json.dumps(doc).encode()
+        text += b" " * ((-len(text)) % 4)
+        body = struct.pack("<I4s", len(text), b"JSON") + text + data[20 + n:]
+        path.write_bytes(struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body)
     return path
 
 
@@ -324,6 +357,25 @@ def morphed(tmp_path_factory):
     src = morph_document(tmp_path_factory.mktemp("morph") / "shapes.glb")
     asset, meshes = notch_edit(src, "Shape", resolution=40, size=8, on_surface=True)
     return src, asset, meshes, write_result(asset, meshes, src.with_name("shapes-edited.glb"))[0]
+
+
+def test_node_weights_and_shape_key_clips_reach_the_patch(tmp_path, gltf_validator):
+    """Nodes' own morph weights (which pygltflib cannot hold) are written back as the input had them; the
+    patch gets its source node's, and the clip that plays the source's shape keys plays the patch's."""
+    from preditor3d.meshfiles import gltf_json
+
+    src = morph_document(tmp_path / "breathing.glb", animated=True)
+    asset, meshes = notch_edit(src, "Shape", resolution=40, size=8, on_surface=True)
+    out = write_result(asset, meshes, tmp_path / "breathing-edited.glb")[0]
+    data = gltf_json(out)
+    nodes = data["nodes"]
+    assert nodes[0]["weights"] == [0.75, 0.125] and nodes[1]["weights"] == [0.5, 0.5]
+    assert nodes[-1]["name"] == PATCH_NODE and nodes[-1]["weights"] == [0.75, 0.125]
+    (anim,) = data["animations"]
+    assert anim["channels"] == [{"sampler": 0, "target": {"node": 0, "path": "weights"}},
+                                {"sampler": 0, "target": {"node": len(nodes) - 1, "path": "weights"}}]
+    report = gltf_validator(out)
+    assert report["issues"]["numErrors"] == 0, report["issues"]["messages"][:5]
 
 
 def test_the_patch_keeps_the_edited_meshs_morph_targets(morphed):

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import copy
 import io
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +58,8 @@ class Document:
     blob: bytearray
     source_json: dict | None = None
     """The input's JSON as read, to give back what pygltflib drops on writing (empty extras values)."""
+    node_weights: dict[int, list[float]] = field(default_factory=dict)
+    """Nodes' own morph weights (``node.weights``, which pygltflib's Node has no field for), by node."""
 
     # -- accessors ------------------------------------------------------------------------------------
     def read(self, index: int) -> np.ndarray:
@@ -162,6 +164,9 @@ def read_document(path: Path) -> Document:
     except MeshFileError as exc:
         raise DocumentError(str(exc)) from None
     doc = Document(gltf, blob, source_json)
+    for k, node in enumerate((source_json or {}).get("nodes") or []):
+        if isinstance(node, dict) and isinstance(node.get("weights"), list):
+            doc.node_weights[k] = list(node["weights"])
     for img in gltf.images:
         if img.uri is None:
             continue
@@ -447,10 +452,17 @@ def _add_patch(asset: Asset, assembled, doc: Document, sources: list[Source | No
     # under it (a rigid child moves exactly as its parent, and the node stays a plain node in every tool)
     carriers = {what for kind, what in motion.values()}
     joint_nodes = {j for skin in gltf.skins for j in skin.joints}
+    # rigid parts that all hang under one node (the robot's Head_2/3/4 under Head_1, itself under the Head
+    # bone): the patch becomes their sibling, so it moves as they do and imports like them everywhere
+    own_parents = {par.get(sources[k].node) for k, m in motion.items() if m[0] == "rigid"}
     parent = None
-    if skinned and all(kind == "rigid" for kind, _ in motion.values()) and len(carriers) == 1 and \
+    if skinned and all(kind == "rigid" for kind, _ in motion.values()) and len(own_parents) == 1 and \
+            None not in own_parents:
+        parent = own_parents.pop()
+    elif skinned and all(kind == "rigid" for kind, _ in motion.values()) and len(carriers) == 1 and \
             not carriers & joint_nodes:
         parent = carriers.pop()
+    if parent is not None:
         inv = np.linalg.inv(world[parent])
         positions = positions @ inv[:3, :3].T + inv[:3, 3]
         frame[:] = inv[:3, :3]
@@ -563,12 +575,22 @@ def _add_patch(asset: Asset, assembled, doc: Document, sources: list[Source | No
     prim = pygltflib.Primitive(attributes=attrs, indices=indices, material=len(gltf.materials) - 1, mode=4)
     patch_mesh = pygltflib.Mesh(name="preditor3d_edited_region", primitives=[prim])
     if morph is not None:
-        prim.targets, patch_mesh.weights, names = morph
+        prim.targets, patch_mesh.weights, names, morph_node = morph
         if names is not None:
             patch_mesh.extras = {"targetNames": names}
     gltf.meshes.append(patch_mesh)
     node = pygltflib.Node(name=PATCH_NODE, mesh=len(gltf.meshes) - 1,
                           extras={"preditor3d": {"edited_region": True}})
+    if morph is not None:
+        if morph_node in doc.node_weights and len(doc.node_weights[morph_node]) == len(prim.targets):
+            doc.node_weights[len(gltf.nodes)] = list(doc.node_weights[morph_node])
+        # the clips that play the source's shape keys play the patch's too (the same samplers)
+        for anim in gltf.animations:
+            for ch in list(anim.channels):
+                if ch.target is not None and ch.target.node == morph_node and ch.target.path == "weights":
+                    anim.channels.append(pygltflib.AnimationChannel(
+                        sampler=ch.sampler, target=pygltflib.AnimationChannelTarget(node=len(gltf.nodes),
+                                                                                    path="weights")))
     if skinned:
         ibm = np.stack(ibms).transpose(0, 2, 1).reshape(-1, 16).astype(np.float32)
         ibm_acc = doc.add_accessor(ibm, target=None, type_="MAT4")
@@ -605,7 +627,7 @@ def _target_names(mesh) -> list | None:
 def _patch_targets(asset: Asset, patch, doc: Document, sources: list, originals: dict, cuts: dict,
                    src_part: np.ndarray, src_local: np.ndarray, frame: np.ndarray, world: dict):
     """Morph targets for the patch, so the input's shape keys move the edited region too: (targets, the
-    mesh's default weights, its ``extras.targetNames``), or None when no part the patch comes from has any.
+    mesh's default weights, its ``extras.targetNames``, the node whose weights the clips animate), or None when no part the patch comes from has any.
 
     Each patch vertex takes the delta of its source vertex (``patch.source``, the vertex its skin comes
     from; a copy along the seam takes its kept twin's own, interpolated delta, so the seam stays closed
@@ -665,7 +687,8 @@ def _patch_targets(asset: Asset, patch, doc: Document, sources: list, originals:
         targets.append(entry)
     weights = gltf.meshes[chosen].weights
     weights = [float(w) for w in weights] if weights and len(weights) == n_targets else None
-    return targets, weights, names if names is not None and len(names) == n_targets else None
+    node = sources[max((k for k in has if sources[k].mesh == chosen), key=lambda k: int(count[k]))].node
+    return targets, weights, names if names is not None and len(names) == n_targets else None, node
 
 
 def split_by_motion(asset: Asset, patch, motion: dict, v_off: np.ndarray):
@@ -840,6 +863,8 @@ def document_bytes(doc: Document, out: Path) -> dict[str, bytes]:
     data = json.loads(gltf.gltf_to_json(separators=(",", ":"), indent=None))
     if doc.source_json is not None:
         _restore_empty(doc.source_json, data)
+    for k, weights in doc.node_weights.items():
+        data["nodes"][k]["weights"] = list(weights)
     text = json.dumps(data, separators=(",", ":"), ensure_ascii=False, allow_nan=False).encode("utf-8")
     if not glb:
         return {out.name: text, f"{out.stem}.bin": bytes(doc.blob)}
