@@ -251,6 +251,34 @@ def test_gltf_output_is_json_and_bin_and_vertex_colours_need_no_texture(tmp_path
     assert len(doc.gltf.images) == len(read_document(CHARACTER).gltf.images)
 
 
+@pytest.mark.parametrize("tag", ["o", "g"])
+def test_an_obj_keeps_its_objects_and_groups_by_name(tmp_path, tag):
+    """Objects (``o``) or groups (``g``) of an OBJ are parts with their names, and an edit of one writes
+    the others back under their own names, with their own vertices."""
+    from preditor3d.extract.output import PATCH_NAME
+
+    box = trimesh.creation.box(extents=[1.0, 0.6, 1.0])
+    hat = trimesh.creation.cone(radius=0.3, height=0.4)
+    hat.apply_translation([0.0, 0.3, 0.0])
+    lines = []
+    for name, m, off in (("Body", box, 0), ("Hat", hat, len(box.vertices))):
+        lines.append(f"{tag} {name}")
+        lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in m.vertices]
+        lines += [f"f {a + 1 + off} {b + 1 + off} {c + 1 + off}" for a, b, c in m.faces]
+    src = tmp_path / "figure.obj"
+    src.write_text("\n".join(lines) + "\n")
+    asset = load_asset(src)
+    assert sorted(asset.part_names) == ["Body", "Hat"]
+    asset, meshes = notch_edit(src, "Hat", resolution=40, asset=asset, on_surface=True)
+    assert len(meshes[PATCH_NAME].faces) > 0, {k: len(m.faces) for k, m in meshes.items()}
+    out = write_result(asset, meshes, tmp_path / "figure-edited.obj")[0]
+    names = [line.split(maxsplit=1)[1] for line in out.read_text().splitlines() if line.startswith(("o ", "g "))]
+    assert sorted(names) == sorted(["Body", "Hat", PATCH_NAME])
+    back = load_asset(out)
+    body = back.parts[back.part_names.index("Body")].mesh
+    np.testing.assert_allclose(np.sort(body.vertices, axis=0), np.sort(box.vertices, axis=0), atol=1e-6)
+
+
 def test_obj_and_ply_inputs_are_written_back_in_their_own_format(tmp_path):
     assert default_suffix(COW) == ".obj" and default_suffix(ROBOT) == ".glb"
     asset, meshes = notch_edit(COW, load_asset(COW).part_names[0], resolution=40)

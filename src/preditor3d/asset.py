@@ -202,7 +202,10 @@ def load_asset(path: str | Path, frame: Frame | None = None) -> Asset:
     except MeshFileError as exc:
         raise MeshError(str(exc)) from None
     try:
-        scene = trimesh.load(str(path), process=False, force="scene")
+        # an OBJ's objects and groups stay parts with their names (trimesh merges them by default), so an
+        # edit writes them back as they were
+        split = {"split_objects": True, "split_groups": True} if path.suffix.lower() == ".obj" else {}
+        scene = trimesh.load(str(path), process=False, force="scene", **split)
     except (MemoryError, KeyboardInterrupt):
         raise
     except Exception as exc:  # trimesh raises many kinds on corrupt input
