@@ -87,7 +87,7 @@ def test_bench_command_writes_its_report(tmp_path, capsys):
     rc = main(["bench", "--quick", "--out", str(tmp_path), "--resolution", "64", "--merge", "none", "average",
                "--regions", "change"])
     assert rc == 0, capsys.readouterr().err
-    for name in ("bench.md", "bench.json", "bench_reconstruction.json", "index.html", "ablation.png",
+    for name in ("bench.md", "bench.json", "bench_reconstruction.json", "bench_output.json", "index.html", "ablation.png",
                  "novel_views.png"):
         assert (tmp_path / name).is_file()
     rows = json.loads((tmp_path / "bench.json").read_text())
@@ -99,6 +99,14 @@ def test_bench_command_writes_its_report(tmp_path, capsys):
     assert {r["reconstruct"] for r in recon} == {"carve", "fit"}
     assert all(0 <= r["iou_between"] <= 1 and r["chamfer_inside_gt_e3"] >= 0 for r in recon)
     assert any(r["mask_iou_colour"] is not None for r in recon)
+    # what an artist gets: the rigged robot (its rig kept, Blender's import) and the quick case
+    assert "## The written output (for artists)" in md
+    out = json.loads((tmp_path / "bench_output.json").read_text())
+    robot, case = out
+    assert robot["case"].startswith("robot") and robot["skins / anims"].endswith("/ 14->14")
+    assert robot["skins / anims"].startswith("4->")
+    assert robot["blender"].startswith(("weighted to", "child of", "no bpy"))
+    assert case["kept identical %"] > 50 and isinstance(case["added"], int)
 
 
 def test_reconstruction_bench_scores_a_ready_made_gtr_on_every_case(tmp_path):

@@ -217,6 +217,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--device", default="cpu", help="torch device of the gtr backend: cpu, cuda, cuda:N or mps")
     b.add_argument("--shapes", action=argparse.BooleanOptionalAction, default=None,
                    help="also compare them on curved shapes added to the bundled meshes (default: unless --quick)")
+    b.add_argument("--output-checks", action=argparse.BooleanOptionalAction, default=True,
+                   help="also write each case with the edit's defaults into its own document, and the shipped "
+                        "rigged robot, and report open edges added, patch and kept triangles, the glTF "
+                        "validator and Blender's import (default: on)")
 
     from .blender import add_blender_addon_parser
     from .evaluate.edit3d_bench import add_edit3d_bench_parser
@@ -562,7 +566,7 @@ def _cmd_bench(args) -> int:
         paths = bench_command(stage.dir, meshes_dir=meshes, resolutions=args.resolution, merges=args.merge,
                               regions=args.regions, clip_weights=args.clip_weights, quick=args.quick,
                               reconstructions=reconstructions, shapes=args.shapes, weights_gtr=args.weights_gtr,
-                              gtr_refine=args.gtr_refine, device=args.device)
+                              gtr_refine=args.gtr_refine, device=args.device, output_checks=args.output_checks)
     print(f"bench written: {out / paths['markdown'].name} and {out / paths['html'].name}")
     return 0
 

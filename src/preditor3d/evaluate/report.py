@@ -155,9 +155,11 @@ def runtime_table(scores: list[CaseScore]) -> str:
 
 def write_report(scores: list[CaseScore], out: Path, title: str = "preditor3d bench",
                  notes: list[str] | None = None, reconstruction: list[ReconScore] | None = None,
-                 figure_rows: list[tuple[str, dict[str, np.ndarray]]] | None = None) -> dict[str, Path]:
+                 figure_rows: list[tuple[str, dict[str, np.ndarray]]] | None = None,
+                 output: list[dict] | None = None) -> dict[str, Path]:
     """Markdown, JSON, PNG plots and an HTML page into ``out``; returns their paths. ``reconstruction``
-    adds the reconstruction and lifting tables; ``figure_rows`` the novel-view figure."""
+    adds the reconstruction and lifting tables; ``figure_rows`` the novel-view figure; ``output`` the
+    table of what an artist gets (:func:`preditor3d.evaluate.output.output_rows`)."""
     out.mkdir(parents=True, exist_ok=True)
     conv = ("Chamfer: mean of the two directed mean exact point-to-surface distances, 20,480 area-uniform "
             "samples per mesh, unit frame of the input (largest extent 1); 'outside' drops samples within "
@@ -170,8 +172,15 @@ def write_report(scores: list[CaseScore], out: Path, title: str = "preditor3d be
         md += (f"\n## Reconstruction (edited region, oracle regions, merge average)\n\n{RECON_CONVENTION}\n\n"
                f"{reconstruction_table(reconstruction)}\n\n## Lifting (3D-mask IoU)\n\n{LIFT_CONVENTION}\n\n"
                f"{lifting_table(reconstruction)}\n")
+    if output is not None:
+        from .output import OUTPUT_CONVENTION, output_table
+
+        md += f"\n## The written output (for artists)\n\n{OUTPUT_CONVENTION}\n\n{output_table(output)}\n"
     paths = {"markdown": out / "bench.md", "json": out / "bench.json", "html": out / "index.html"}
     paths["markdown"].write_text(md)
+    if output is not None:
+        paths["json_output"] = out / "bench_output.json"
+        paths["json_output"].write_text(json.dumps(output, indent=1))
     paths["json"].write_text(json.dumps([asdict(s) | {"seconds_merge_stage": s.seconds_merge_stage}
                                          for s in scores], indent=1))
     if reconstruction is not None:

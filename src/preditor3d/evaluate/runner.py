@@ -488,7 +488,7 @@ def run_reconstruction_bench(cases: Iterable, reconstructions: Iterable[str] = R
 
 
 #: What ``bench`` writes into its folder (besides ``cases/`` and ``outputs/``).
-BENCH_FILES = ("bench.md", "bench.json", "bench_reconstruction.json", "index.html", "ablation.png", "novel_views.png")
+BENCH_FILES = ("bench.md", "bench.json", "bench_reconstruction.json", "bench_output.json", "index.html", "ablation.png", "novel_views.png")
 #: Bundled meshes of ``--quick``.
 QUICK_MESHES = 2
 #: Bundled meshes that get the curved-shape add cases (:mod:`preditor3d.gtedit.shapes`) in a full bench.
@@ -537,7 +537,7 @@ def bench_command(out: Path, meshes_dir: str | Path | None = None, resolutions: 
                   clip_weights: str | None = None, quick: bool = False,
                   reconstructions: Iterable[str] | None = None, shapes: bool | None = None,
                   weights_gtr: str | Path | None = None, gtr_refine: bool = False, device: str = "cpu",
-                  reconstructors: dict[str, Any] | None = None) -> dict[str, Path]:
+                  reconstructors: dict[str, Any] | None = None, output_checks: bool = True) -> dict[str, Path]:
     """``preditor3d bench``: make the cases, run and score them, add CLIP metrics where weights exist,
     compare the reconstruction backends and the two liftings on the add / replace cases (and, with
     ``shapes``, on curved shapes added to bundled meshes; default: unless ``quick``), write the report.
@@ -545,7 +545,10 @@ def bench_command(out: Path, meshes_dir: str | Path | None = None, resolutions: 
     backend whose weights are missing, are skipped with a note in the report. ``quick``: the first bundled
     meshes and every one of the user's, a third of the case kinds, one reconstruction case.
     ``reconstructions`` (default: carve and fit, and gtr when ``weights_gtr`` is given): ``gtr`` is built
-    once with its weights loaded before the first case (``reconstructors`` may hold it ready-made)."""
+    once with its weights loaded before the first case (``reconstructors`` may hold it ready-made).
+    ``output_checks``: what an artist gets (:mod:`.output`: open edges the edit added, patch triangles,
+    kept triangles, validator, Blender) on every case and the rigged robot, at the first resolution
+    (``quick``: one case, Blender on the robot only)."""
     from ..gtedit import DEFAULT_MESHES, load_case, make_cases
     from ..segment import DETECTORS
     from ..weights import MissingWeightsError
@@ -634,4 +637,10 @@ def bench_command(out: Path, meshes_dir: str | Path | None = None, resolutions: 
         recon, rows = run_reconstruction_bench(recon_cases[:1] if quick else recon_cases, reconstructions,
                                                resolution=max(resolutions), regions="given",
                                                figure_cases=1 if quick else 3, reconstructors=reconstructors)
-    return write_report(scores, out, notes=notes, reconstruction=recon, figure_rows=rows)
+    artist = None
+    if output_checks:
+        from .output import output_rows
+
+        artist = output_rows(cases[:1] if quick else cases, outputs / "artist", resolutions[0],
+                             blender_cases=not quick)
+    return write_report(scores, out, notes=notes, reconstruction=recon, figure_rows=rows, output=artist)
