@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import pytest
 
-from preditor3d.evaluate.output import blender_check, output_row, output_table, validator_errors
+from preditor3d.evaluate.output import (
+    blender_check,
+    output_row,
+    output_table,
+    validator_errors,
+)
 from preditor3d.extract import ExtractConfig
 from preditor3d.gtedit import load_case, make_cases
 
