@@ -107,6 +107,29 @@ def spill(resolution: int = 128, gap: float = 0.025) -> list[tuple[str, int, int
     return rows
 
 
+def floor_scores(cases, resolution: int, regions: str, merge: str) -> list:
+    """Each add / replace case scored with the ground truth's own field as its "reconstruction" (row
+    ``truth``): the floor the pipeline's lifting, merge and extraction leave at this resolution."""
+    from preditor3d.evaluate.runner import references, score_reconstruction
+    from preditor3d.fields.cache import cached_field
+
+    class TruthField:
+        def __init__(self, truth):
+            self.truth = truth
+
+        def reconstruct(self, edited, original_views, original, user_masks):
+            return cached_field(self.truth, original.spec)
+
+    out = []
+    for case in cases:
+        if case.info.kind not in ("add", "replace"):
+            continue
+        refs = references(case)
+        out.append(score_reconstruction(case, reconstruct="truth", resolution=resolution, regions=regions,
+                                        refs=refs, merge=merge, reconstructor=TruthField(refs["truth"]))[0])
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--resolution", type=int, default=128)
@@ -115,6 +138,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--merge", default="average")
     ap.add_argument("--cases", default=None, help="comma-separated case names (default: all add/replace + shapes)")
     ap.add_argument("--no-lifting", action="store_true")
+    ap.add_argument("--no-floor", action="store_true", help="skip the floor: the truth's own field run through "
+                    "the same pipeline (what a perfect reconstruction would score)")
     ap.add_argument("--out", default=None, help="folder for the figure and the JSON rows")
     args = ap.parse_args(argv)
     warnings.filterwarnings("ignore", category=RuntimeWarning)
@@ -145,10 +170,13 @@ def main(argv: list[str] | None = None) -> int:
         scores, rows = run_reconstruction_bench(cases, resolution=a, regions=args.regions,
                                                 lifting=not args.no_lifting, merge=args.merge,
                                                 figure_cases=4 if args.out else 0)
+        if not args.no_floor:
+            scores += floor_scores(cases, a, args.regions, args.merge)
     print("\n## Reconstruction\n")
     print(reconstruction_table(scores))
     carve = {s.case: s for s in scores if s.reconstruct == "carve"}
     fit = [s for s in scores if s.reconstruct == "fit"]
+    floor = {s.case: s for s in scores if s.reconstruct == "truth"}
     ok_cd = sum(s.chamfer_inside_outer_e3 <= 0.6 * carve[s.case].chamfer_inside_outer_e3 for s in fit)
     ok_iou = sum(s.iou_between > carve[s.case].iou_between and s.iou_above > carve[s.case].iou_above for s in fit)
     for group, pick in (("add/replace (standard set)", lambda s: "-add-" not in s.case),
@@ -161,7 +189,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\n{group}: mean CD fit/carve = {ratio:.2f} (target ≤ 0.6); "
               f"IoU between {np.mean([s.iou_between for s in g]):.3f} vs {np.mean([carve[s.case].iou_between for s in g]):.3f}, "
               f"above {np.mean([s.iou_above for s in g]):.3f} vs {np.mean([carve[s.case].iou_above for s in g]):.3f}; "
-              f"max seconds fit {max(s.seconds_reconstruct for s in g):.1f}")
+              f"max seconds fit {max(s.seconds_reconstruct for s in g):.1f}"
+              + (f"; floor (the truth's own field) CD {np.mean([floor[s.case].chamfer_inside_outer_e3 for s in g]):.2f}, "
+                 f"carve {np.mean([carve[s.case].chamfer_inside_outer_e3 for s in g]):.2f}, "
+                 f"fit {np.mean([s.chamfer_inside_outer_e3 for s in g]):.2f}" if floor else ""))
     print(f"per case: CD ≤ 0.6× carve on {ok_cd}/{len(fit)}, both IoUs above carve on {ok_iou}/{len(fit)}")
     if not args.no_lifting:
         print("\n## Lifting\n")
