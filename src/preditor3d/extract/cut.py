@@ -9,6 +9,13 @@ is computed from its edge's two end points in an order that does not depend on t
 triangles sharing an edge always split it at bit-identical points. New vertices are weighted sums of at
 most three original vertices (``vids``, ``weights``), so any vertex attribute (UVs, normals, skin
 weights, morph targets) can be carried over exactly as the input stores it.
+
+Where the decoded surface joins separate input parts (interpenetrating closed meshes: a character's head
+and body), the patch's cut line runs along several kept lines and is zipped stretch by stretch; what that
+leaves open (the gap at each junction, the stretches of each part's cut line hidden inside the other) is
+then closed by a fill: the edges of the cut lines and strips used an odd number of times are walked into
+loops, each triangulated against the way its edges are used (:func:`zip_plan`). Only where the input's own
+boundary crosses the cut do edges stay open.
 """
 
 from __future__ import annotations
@@ -267,7 +274,7 @@ def cut_mesh(vertices: np.ndarray, faces: np.ndarray, g: CutFunction, h: float, 
     ids = _vertex_ids(faces, corner_f, corner_b, len(vertices))
     tri_ids, seg_ids = ids[0][: 3 * len(kf)].reshape(-1, 3), ids[0][3 * len(kf):].reshape(-1, 2)
     kept_soup = np.unique(kf)
-    split_n = int(len(kept_soup))
+    split_n = len(kept_soup)
     dropped = int(nf - whole.sum() - split_n)
     ok = (tri_ids[:, 0] != tri_ids[:, 1]) & (tri_ids[:, 1] != tri_ids[:, 2]) & (tri_ids[:, 2] != tri_ids[:, 0])
     return Cut(len(vertices), whole, tri_ids[ok], kf[ok], ids[1], ids[2], seg_ids[seg_ids[:, 0] != seg_ids[:, 1]],
@@ -344,21 +351,26 @@ def chains(segments: np.ndarray, positions: np.ndarray, tol: float) -> list[tupl
     return out
 
 
-def zip_lines(a: np.ndarray, q: np.ndarray, closed: bool) -> list[tuple[tuple[int, int], ...]]:
+def zip_lines(a: np.ndarray, q: np.ndarray, closed: bool | np.ndarray) -> list[tuple[tuple[int, int], ...]]:
     """Triangles joining two nearly parallel lines of points ``a`` (n,3) and ``q`` (m,3) that run the same
     way: each triangle as three (side, index) pairs (side 0: ``a``, 1: ``q``), wound so that an edge
-    a_i → a_i+1 of ``a`` and q_j+1 → q_j of ``q`` are used backwards (the strip lies to their right)."""
+    a_i → a_i+1 of ``a`` and q_j+1 → q_j of ``q`` are used backwards (the strip lies to their right).
+
+    ``closed`` may instead be a (T,3,2) int array of triangles already made of (side, index) pairs (the
+    gap fill of :func:`zip_plan`): they are returned as they are."""
+    if isinstance(closed, np.ndarray):
+        return [tuple((int(s), int(i)) for s, i in t) for t in closed]
     n, m = len(a), len(q)
     if closed:
         j0 = int(np.argmin(np.linalg.norm(q - a[0], axis=1)))
         q = np.roll(q, -j0, axis=0)
         a = np.concatenate([a, a[:1]])
         q = np.concatenate([q, q[:1]])
-        qi = lambda j: (j + j0) % m  # noqa: E731
-        ai = lambda i: i % n  # noqa: E731
+        qi = lambda j: (j + j0) % m
+        ai = lambda i: i % n
     else:
-        qi = lambda j: j  # noqa: E731
-        ai = lambda i: i  # noqa: E731
+        qi = lambda j: j
+        ai = lambda i: i
     i = j = 0
     na, nq = len(a) - 1, len(q) - 1
     out = []
@@ -374,13 +386,19 @@ def zip_lines(a: np.ndarray, q: np.ndarray, closed: bool) -> list[tuple[tuple[in
 
 
 def zip_plan(kept: list[tuple[np.ndarray, bool]], kept_pos: np.ndarray, patch: list[tuple[np.ndarray, bool]],
-             patch_pos: np.ndarray, max_distance: float, share: float = 0.9
-             ) -> list[tuple[np.ndarray, np.ndarray, bool]]:
+             patch_pos: np.ndarray, max_distance: float, share: float = 0.9, fill: bool = True,
+             cap_size: float | None = None) -> list[tuple[np.ndarray, np.ndarray, bool | np.ndarray]]:
     """Which kept cut line to zip to which patch cut line: (kept indices, patch indices running the same
     way, closed). A patch line and a kept line that lie on each other (within ``max_distance``, at least
     ``share`` of the points of each) are zipped whole, when both are loops or both are open, each kept
     line once. Where the decoded surface joins separate input parts, a patch line runs along several
-    kept lines: it is zipped stretch by stretch (:func:`_runs`)."""
+    kept lines: it is zipped stretch by stretch (:func:`_runs`).
+
+    With ``fill``, the holes the zips leave (the gaps at the junctions between stretches, the stretches
+    of kept lines hidden inside another part, cut lines that nothing else meets) are closed too
+    (:func:`_fill`): one last entry whose third item holds its triangles. Closed lines that meet nothing
+    and that the caller caps (kept loops; patch loops no wider than ``cap_size``, by default
+    ``2 * max_distance / 1.5``) are left to it; every kept loop the fill closes is named in the plan."""
     if not kept or not patch:
         return []
     kpts = np.concatenate([kept_pos[a] for a, _ in kept])
@@ -411,6 +429,9 @@ def zip_plan(kept: list[tuple[np.ndarray, bool]], kept_pos: np.ndarray, patch: l
         used_p.add(p)
         out.append((line, q, closed))
     out += _runs(kept, kept_pos, patch, patch_pos, max_distance, used_k, used_p, tree, klab)
+    if fill and out:
+        out += _fill(out, kept, kept_pos, patch, patch_pos,
+                     2 * max_distance / 1.5 if cap_size is None else cap_size, max_distance)
     return out
 
 
@@ -418,7 +439,8 @@ def _runs(kept, kept_pos, patch, patch_pos, max_distance, used_k, used_p, tree, 
           ) -> list[tuple[np.ndarray, np.ndarray, bool]]:
     """A patch line that runs along several kept lines (separate input parts the decoded surface joins),
     zipped stretch by stretch: each run of its points nearest one kept line to the stretch of that line
-    between the run's ends (each kept point zipped once; the junctions between parts stay open)."""
+    between the run's ends (each kept point zipped once; the junctions between parts are left to
+    :func:`_fill`)."""
     kidx = np.concatenate([np.arange(len(a)) for a, _ in kept])
     taken = [np.zeros(len(a), bool) for a, _ in kept]
     out = []
@@ -458,6 +480,156 @@ def _runs(kept, kept_pos, patch, patch_pos, max_distance, used_k, used_p, tree, 
             used_k_line = line[span]
             out.append((used_k_line, q[run], False))
     return out
+
+
+def _fill(plan, kept, kept_pos, patch, patch_pos, cap_size: float, max_chord: float, tol: float = 1e-7
+          ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Close what the zips leave open. The cut lines (each running the way its own triangles use it) and
+    the zip strips are counted edge by edge, points within ``tol`` taken as one; an edge used an odd
+    number of times is open (once, or three times where the input folds over itself). The open edges
+    are walked into loops (the gap at a junction between two stretches, a stretch of a kept line hidden
+    inside another part together with the other part's hidden stretch, bits of line that nothing met)
+    and each loop is triangulated against the way its edges are used, by zipping its two halves between
+    its two farthest points. A path between two ends of the input's own boundary is closed by its chord
+    where that is no longer than ``max_chord``; longer ones stay open (the input was open there).
+
+    Lines the caller caps are left to it: closed kept lines that nothing zips and no wider than
+    ``cap_size``, and such patch lines. Returns the entries to add to the plan: each kept loop the fill
+    closes that no entry zips whole (so the caller does not cap it too), then one entry (kept indices,
+    patch indices, (T,3,2) triangles) holding the fill."""
+    first_q = plan[0][1][:1]
+    zk = np.unique(np.concatenate([np.asarray(a, np.int64) for a, _, _ in plan]))
+    zq = np.unique(np.concatenate([np.asarray(q, np.int64) for _, q, _ in plan]))
+    wide = lambda x, pts: len(x) >= 3 and np.ptp(pts[x], axis=0).max() > cap_size
+    k_use = [(a, c) for a, c in kept if not c or np.isin(a, zk).any() or wide(a, kept_pos)]
+    p_use = [(q, c) for q, c in patch if not c or len(q) < 3 or np.isin(q, zq).any() or wide(q, patch_pos)]
+    whole = {id(a) for a, _, _ in plan}
+    extra = [(a, first_q, np.zeros((0, 3, 2), np.int64)) for a, c in k_use if c and id(a) not in whole]
+    k_idx = np.unique(np.concatenate([a for a, _ in k_use])) if k_use else np.zeros(0, np.int64)
+    p_idx = np.unique(np.concatenate([q for q, _ in p_use])) if p_use else np.zeros(0, np.int64)
+    nk = len(k_idx)
+    pos = np.concatenate([kept_pos[k_idx], patch_pos[p_idx]])
+    if len(pos) < 3:
+        return extra
+
+    def node(side: int, x) -> np.ndarray:
+        x = np.asarray(x, np.int64)
+        return np.searchsorted(k_idx, x) if side == 0 else nk + np.searchsorted(p_idx, x)
+
+    edges = []
+    for side, lines in ((0, k_use), (1, p_use)):
+        for a, c in lines:
+            v = node(side, a)
+            edges.append(np.stack([v, np.roll(v, -1)], 1) if c else np.stack([v[:-1], v[1:]], 1))
+    tris = []
+    for a, q, c in plan:
+        t = np.array(zip_lines(kept_pos[a], patch_pos[q], c), np.int64).reshape(-1, 3, 2)
+        if len(t):
+            side, i = t[..., 0], t[..., 1]
+            tris.append(np.where(side == 0, node(0, np.asarray(a)[np.where(side == 0, i, 0)]),
+                                 node(1, np.asarray(q)[np.where(side == 1, i, 0)])))
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    pairs = cKDTree(pos).query_pairs(tol, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(pos), len(pos)))
+    _, lab = connected_components(graph, directed=False)
+    rep = np.zeros(lab.max() + 1, np.int64)  # each cluster of points stands for its first
+    rep[lab[::-1]] = np.arange(len(pos))[::-1]
+    edges = [lab[x] for x in edges]
+    if tris:
+        t = lab[np.concatenate(tris)]
+        t = t[(t[:, 0] != t[:, 1]) & (t[:, 1] != t[:, 2]) & (t[:, 2] != t[:, 0])]
+        edges.append(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]))
+    e = np.concatenate(edges)
+    e = e[e[:, 0] != e[:, 1]]
+    if not len(e):
+        return extra
+    key, inv, count = np.unique(np.sort(e, axis=1), axis=0, return_inverse=True, return_counts=True)
+    net = np.bincount(inv.ravel(), weights=np.where(e[:, 0] < e[:, 1], 1.0, -1.0), minlength=len(key))
+    odd = count % 2 == 1
+    d = np.where((net[odd] > 0)[:, None], key[odd], key[odd][:, ::-1])  # the way the surface uses them
+    cycles, paths = _cycles(d)
+    cycles += [x for x in paths if len(x) >= 3 and np.linalg.norm(pos[rep[x[0]]] - pos[rep[x[-1]]]) <= max_chord]
+    out_t = []
+    for c in cycles:
+        p = pos[rep[c]]
+        if len(c) == 3:
+            out_t.append(np.array([[c[0], c[2], c[1]]]))
+            continue
+        i0 = int(np.argmax(np.linalg.norm(p - p[0], axis=1)))
+        c, p = np.roll(c, -i0), np.roll(p, -i0, axis=0)
+        k = int(np.clip(np.argmax(np.linalg.norm(p - p[0], axis=1)), 1, len(c) - 2))
+        a_side, b_side = c[:k + 1], c[k + 1:][::-1]
+        t = np.array(zip_lines(p[:k + 1], p[k + 1:][::-1], False), np.int64).reshape(-1, 3, 2)
+        out_t.append(np.where(t[..., 0] == 0, a_side[t[..., 1].clip(0, len(a_side) - 1)],
+                              b_side[t[..., 1].clip(0, len(b_side) - 1)]))
+    if not out_t:
+        return extra
+    t = rep[np.concatenate(out_t)]
+    is_k = t < nk
+    ks, k_inv = np.unique(k_idx[t[is_k]], return_inverse=True)
+    qs, q_inv = np.unique(p_idx[t[~is_k] - nk], return_inverse=True)
+    tri = np.zeros(t.shape + (2,), np.int64)
+    tri[..., 0] = np.where(is_k, 0, 1)
+    tri[is_k, 1] = k_inv.ravel()
+    tri[~is_k, 1] = q_inv.ravel()
+    return extra + [(ks, qs if len(qs) else first_q, tri)]
+
+
+def _cycles(d: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Walks along the edges ``d`` (E,2), each edge used once, following an edge's own direction where the
+    point has one left (else against it: where the input folds over itself, three triangles may share an
+    edge and the open edges do not all run one way): the simple cycles of 3 or more points, turned to run
+    with most of their edges, and the paths between points of odd degree (the input's own boundary)."""
+    if not len(d):
+        return [], []
+    n = int(d.max()) + 1
+    ends = np.concatenate([d[:, 0], d[:, 1]])  # incidence k: edge k % E, leaving its point when k < E
+    order = np.argsort(ends, kind="stable")
+    starts = np.searchsorted(ends[order], np.arange(n + 1))
+    ptr_f, ptr_b = starts[:-1].copy(), starts[:-1].copy()
+    used = np.zeros(len(d), bool)
+    m = len(d)
+    degree = np.diff(starts)
+
+    def next_edge(v: int) -> tuple[int, bool]:
+        for forward, ptr in ((True, ptr_f), (False, ptr_b)):
+            while ptr[v] < starts[v + 1]:
+                k = int(order[ptr[v]])
+                if (k < m) == forward and not used[k % m]:
+                    return k % m, forward
+                ptr[v] += 1
+        return -1, True
+
+    cycles, paths = [], []
+    odd = np.flatnonzero(degree % 2 == 1)
+    for v0 in np.concatenate([odd, ends[:m]]):
+        v0 = int(v0)
+        e, fwd = next_edge(v0)
+        if e < 0:
+            continue
+        path, dirs, where = [v0], [], {v0: 0}
+        while e >= 0:
+            used[e] = True
+            v = int(d[e, 1] if fwd else d[e, 0])
+            dirs.append(fwd)
+            if v in where:
+                p = where[v]
+                if len(path) - p >= 3:
+                    c = np.array(path[p:], np.int64)
+                    cycles.append(c if 2 * sum(dirs[p:]) >= len(c) else c[::-1])
+                for x in path[p + 1:]:
+                    del where[x]
+                del path[p + 1:]
+                del dirs[p:]
+            else:
+                where[v] = len(path)
+                path.append(v)
+            e, fwd = next_edge(v)
+        if len(path) >= 2:
+            paths.append(np.array(path, np.int64) if 2 * sum(dirs) >= len(dirs) else np.array(path[::-1], np.int64))
+    return cycles, paths
 
 
 # ---------------------------------------------------------------------------------------------- checking
