@@ -8,6 +8,8 @@ the 2D edit is the case's edited views (with simulated collateral damage), regio
 model-free ``change`` backend. Every (case, merge) runs twice: *cold* with an empty field cache (a fresh
 ``$PREDITOR3D_CACHE``), then *warm* with the entry the cold run stored. The targets (issue 9) are on the
 mean merge stage (everything after the edited views exist) and on the peak RSS of the A = 256 process.
+The patch is the core's raw one (``extract.config.RAW``: marching cubes beside the kept triangles, vertex
+colours); the edit's default artist's patch (stitched, decimated, textured) is timed by bench_output.py.
 
     python benchmarks/bench_core.py                 # 5 cases × 3 merges × A = 64, 128, 256
     python benchmarks/bench_core.py --all           # all 18 cases

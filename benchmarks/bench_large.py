@@ -104,6 +104,7 @@ def _child(task: str, mesh_path: str, edit_path: str, out_dir: str, queue) -> No
     import numpy as np
 
     from preditor3d.asset import load_asset, write_scene
+    from preditor3d.extract.config import RAW
 
     times: dict[str, float] = {}
     t = time.perf_counter()
@@ -124,7 +125,8 @@ def _child(task: str, mesh_path: str, edit_path: str, out_dir: str, queue) -> No
 
         data = np.load(edit_path)
         edited = Views(rgb=data["rgb"], alpha=data["alpha"], rig=views.rig)
-        config = EditConfig(resolution=RESOLUTION, merge=MergeConfig(mode="average"), progress=False)
+        config = EditConfig(resolution=RESOLUTION, merge=MergeConfig(mode="average"), progress=False,
+                            extract=RAW)  # the core (the artist's patch: bench_output.py)
         result = run_edit(asset, data["masks"], ProvidedEditor(edited), DETECTORS.create("change"),
                           config=config, original_views=views)
         times.update({f"  {k}": v for k, v in result.timings.items() if k != "render"})

@@ -74,6 +74,7 @@ def _child(mesh_path: str, resolution: int, queue) -> None:
 
     from preditor3d.asset import load_asset
     from preditor3d.edit2d import ProvidedEditor
+    from preditor3d.extract.config import RAW
     from preditor3d.merge import MergeConfig
     from preditor3d.pipeline import EditConfig, render_views, run_edit
     from preditor3d.segment import DETECTORS
@@ -101,7 +102,8 @@ def _child(mesh_path: str, resolution: int, queue) -> None:
         rgb[inside] = 0.6 * np.array([0.9, 0.1, 0.1], np.float32) + 0.4 * rgb[inside]
         masks = ndimage.binary_dilation(inside, structure=np.ones((1, 3, 3), bool), iterations=6)
         edited = Views(rgb=rgb, alpha=views.alpha, rig=views.rig)
-        config = EditConfig(resolution=resolution, merge=MergeConfig(mode="average"), progress=False)
+        config = EditConfig(resolution=resolution, merge=MergeConfig(mode="average"), progress=False,
+                            extract=RAW)  # the core (the artist's patch: bench_output.py)
         result = run_edit(asset, masks, ProvidedEditor(edited), DETECTORS.create("change"), config=config,
                           original_views=views)
         times.update({k: v for k, v in result.timings.items() if k not in ("render", "edit 2D")})

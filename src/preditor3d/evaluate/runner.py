@@ -31,6 +31,7 @@ import numpy as np
 from ..asset import Part, asset_from_parts, load_asset
 from ..cameras import orbit_rig
 from ..edit2d import ProvidedEditor
+from ..extract.config import RAW, ExtractConfig
 from ..merge import MODES, MergeConfig
 from ..pipeline import EditConfig, run_edit
 from ..render import render
@@ -242,9 +243,11 @@ def references(case, seed: int = 0) -> dict[str, Any]:
 
 def score_case(case, merge: str = "average", resolution: int = 128, dilation: int = 2, theta: float = 0.5,
                regions: str = "change", detector=None, seed: int = 0, output: Path | None = None,
-               refs: dict[str, Any] | None = None, reconstructor=None) -> CaseScore:
+               refs: dict[str, Any] | None = None, reconstructor=None, extract: ExtractConfig = RAW) -> CaseScore:
     """Run the pipeline on one ground-truth case with the case's (disturbed) edited views; score it.
-    ``output`` (a .glb path) keeps the edited mesh; ``refs`` are the case's :func:`references`."""
+    ``output`` (a .glb path) keeps the edited mesh; ``refs`` are the case's :func:`references`.
+    ``extract``: the patch's settings; by default the raw patch, since the scores are of the merge (the
+    artist's patch, the edit's default, is measured by :mod:`.output`)."""
     from ..asset import write_scene
     from ..gtedit import region_mask
 
@@ -253,7 +256,8 @@ def score_case(case, merge: str = "average", resolution: int = 128, dilation: in
     original = refs["original"]
     views_e = case.edited_views()
     views_i = render(original, views_e.rig)
-    config = EditConfig(resolution=resolution, merge=MergeConfig(merge, dilation, theta), progress=False)
+    config = EditConfig(resolution=resolution, merge=MergeConfig(merge, dilation, theta), progress=False,
+                        extract=extract)
     result = run_edit(original, case.user_masks(), ProvidedEditor(views_e), detector, reconstructor, config=config,
                       source=case.info.source_prompt, target=case.info.target_prompt, original_views=views_i)
     if output is not None:
@@ -390,6 +394,8 @@ def score_reconstruction(case, reconstruct: str = "carve", resolution: int = 128
     """Run the pipeline on a case with reconstruction backend ``reconstruct``; score its edited region.
     ``reconstructor``: the backend's object, built by the caller (a learned one, its weights loaded once
     for a whole bench); by default one is made from the name (model-free backends only need the name).
+    The output is extracted with the raw patch (:data:`~preditor3d.extract.config.RAW`): the scores are of
+    the reconstruction, not of the patch's simplification.
     ``lifting`` also lifts the regions by colour coding (:func:`preditor3d.lift.colour.lift_colour`, with
     the same reconstructor). Returns the score and, with ``figure``, renders (rgb, alpha) of the output
     from :data:`FIGURE_VIEWS`."""
@@ -405,7 +411,7 @@ def score_reconstruction(case, reconstruct: str = "carve", resolution: int = 128
     if reconstructor is None:
         reconstructor = FitReconstructor() if reconstruct == "fit" and "fit" not in RECONSTRUCTORS.names \
             else RECONSTRUCTORS.create(reconstruct)
-    config = EditConfig(resolution=resolution, merge=MergeConfig(merge), progress=False)
+    config = EditConfig(resolution=resolution, merge=MergeConfig(merge), progress=False, extract=RAW)
     masks = case.user_masks()
     result = run_edit(original, masks, ProvidedEditor(views_e), detector, reconstructor, config=config,
                       source=case.info.source_prompt, target=case.info.target_prompt, original_views=views_i)

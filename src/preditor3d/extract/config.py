@@ -9,17 +9,18 @@ from typing import Literal
 
 @dataclass(frozen=True)
 class ExtractConfig:
-    """How the changed region is decoded and joined to the kept triangles."""
+    """How the changed region is decoded and joined to the kept triangles. The defaults make the patch an
+    artist can use as it is (stitched, light, textured); :data:`RAW` is the core's fast path."""
 
-    patch_colors: Literal["vertex", "texture"] = "vertex"
-    """How the patch carries its colour: vertex colours, or a texture baked on its own UV atlas in a PBR
-    material like the nearest original one (about 1–5 s more at A = 128–256)."""
-    seamless: bool = False
+    patch_colors: Literal["vertex", "texture"] = "texture"
+    """How the patch carries its colour: a texture baked on its own UV atlas in a PBR material like the
+    nearest original one, or vertex colours (a fraction of a second less)."""
+    seamless: bool = True
     """Cut the kept triangles and the patch along one line and stitch them there, so the edit opens no
-    cracks (the faces the cut crosses are split; about 1 s more at A = 128)."""
-    simplify: bool = False
+    cracks (the faces the cut crosses are split); off: the raw patch beside the kept triangles."""
+    simplify: bool = True
     """Decimate the patch towards the input's triangle density around the edit, never moving its surface
-    further than half a voxel (raw marching cubes otherwise)."""
+    further than half a voxel; off: raw marching cubes."""
     patch_faces: int | None = None
     """Decimate the patch to this many triangles, whatever the error (implies simplify)."""
     max_error_voxels: float = 0.5
@@ -36,3 +37,8 @@ class ExtractConfig:
             raise ValueError(f"max_error_voxels must be positive, got {self.max_error_voxels}")
         if not self.texels_per_voxel > 0:
             raise ValueError(f"texels_per_voxel must be positive, got {self.texels_per_voxel}")
+
+
+#: The raw patch: marching cubes beside the kept triangles, vertex colours (what the core's speed targets
+#: measure, ``benchmarks/bench_core.py``; ``--no-seamless --no-simplify --patch-colors vertex``).
+RAW = ExtractConfig(patch_colors="vertex", seamless=False, simplify=False)
