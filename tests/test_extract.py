@@ -317,3 +317,65 @@ def test_vertex_colour_patch_and_config_checks(sphere_case):
                      ({"max_error_voxels": 0}, "max_error_voxels")):
         with pytest.raises(ValueError, match=msg):
             ExtractConfig(**bad)
+
+
+def test_artist_patch_is_decimated_after_the_zip_with_the_seam_fixed(sphere_case):
+    """The artist path decimates the zipped patch once: its cut line and strip coarsen too, while the
+    copies of the kept cut line (its open border) stay bit-identical to the kept vertices they copy."""
+    from preditor3d.extract.output import PATCH_NAME
+    from preditor3d.extract.simplify import sampled_distance
+
+    asset, spec, field, merged = sphere_case
+    meshes, _ = assemble(asset, merged, field, config=FULL)
+    patch, st = meshes.patch, meshes.stats
+    kept_all = meshes.cuts[0].values(np.asarray(asset.parts[0].mesh.vertices, np.float64))
+    seam = np.flatnonzero(patch.seam)
+    assert len(seam) and (patch.seam_part[seam] == 0).all() and (patch.seam_part[~patch.seam] == -1).all()
+    np.testing.assert_array_equal(patch.vertices[seam], kept_all[patch.seam_local[seam]])  # bit for bit
+    # the patch's open border is made of the copies only (its own cut line is inside, zipped)
+    border = {p for e in open_edges([meshes[PATCH_NAME]], tol=1e-12) for p in e}
+    copies = {tuple(x) for x in np.round(patch.vertices[seam] / 1e-12).astype(np.int64)}
+    assert border and border <= copies
+    # light: well under the zipped patch as decoded, and within half a voxel of it
+    raw, _ = assemble(asset, merged, field, config=replace(FULL, simplify=False))
+    assert st["patch_faces"] < 0.5 * raw.stats["patch_faces"]
+    assert st["simplified_faces"] == st["patch_faces"] and 0 < st["simplification_error_voxels"] <= 0.5
+    to_unit = asset.frame.to_unit
+    d = sampled_distance((to_unit(patch.vertices), patch.faces), (to_unit(raw.patch.vertices), raw.patch.faces),
+                         spec.voxel_size / 4)
+    assert d <= 0.5 * spec.voxel_size
+
+
+def test_simplify_zipped_keeps_the_copies_bit_exact_and_maps_them_back():
+    from preditor3d.extract.output import _simplify_zipped
+
+    # a finely triangulated spherical cap; its rim plays the copies of the kept cut line
+    ball = trimesh.creation.icosphere(4, 0.4)
+    v = np.asarray(ball.vertices)
+    keep = v[:, 1] > 0.25
+    faces = np.asarray(ball.faces)[keep[ball.faces].all(axis=1)]
+    used = np.unique(faces)
+    v, faces = v[used], np.searchsorted(used, faces)
+    rim = _border_vertices(v, faces)
+    own_ids = np.setdiff1d(np.arange(len(v)), rim)
+    # the kept mesh's vertex table: the rim's vertices at scattered indices
+    kept_unit = np.random.default_rng(0).normal(size=(500, 3))
+    copy_ids = np.random.default_rng(1).choice(500, len(rim), replace=False)
+    kept_unit[copy_ids] = v[rim]
+    new_index = np.empty(len(v), np.int64)
+    new_index[own_ids] = np.arange(len(own_ids))
+    new_index[rim] = len(own_ids) + np.arange(len(rim))
+    h = 0.02
+    own, f, ids, err, done = _simplify_zipped(v[own_ids], new_index[faces], kept_unit, copy_ids, 0.5 * h, 0.0)
+    assert done and len(f) < 0.5 * len(faces) and 0 < err <= 0.5 * h
+    assert sorted(ids) == sorted(copy_ids)  # every copy back once
+    out = np.concatenate([own, kept_unit[ids]])
+    # the rim is the same set of points, bit for bit, and still the open border
+    assert {p.tobytes() for p in out[len(own):]} == {p.tobytes() for p in v[rim]}
+    assert set(_border_vertices(out, f)) == set(range(len(own), len(out)))
+
+
+def _border_vertices(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Vertices on edges used by one face only."""
+    edges = trimesh.Trimesh(vertices, faces, process=False).edges_sorted
+    return np.unique(edges[trimesh.grouping.group_rows(edges, require_count=1)])

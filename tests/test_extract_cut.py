@@ -94,17 +94,7 @@ def test_zipping_two_rings_closes_the_gap():
 def test_a_patch_line_along_two_parts_is_zipped_in_stretches():
     """Two touching parts (two rings) whose decoded union has one outline: it is zipped to each ring
     along the stretch it follows; the rings' inner halves (where the parts meet) are left alone."""
-    t = np.linspace(0, 2 * np.pi, 61)[:-1]
-    ring = lambda cx: np.stack([cx + np.cos(t), np.sin(t), 0 * t], 1)
-    a, b = ring(-0.9), ring(0.9)
-    # the union's outline, counter-clockwise, slightly outside: the left ring's left arc, the right's right arc
-    left = np.stack([-0.9 + 1.01 * np.cos(t), 1.01 * np.sin(t), 0 * t], 1)[(t > np.pi / 3) & (t < 5 * np.pi / 3)]
-    right = np.stack([0.9 + 1.01 * np.cos(t), 1.01 * np.sin(t), 0 * t], 1)
-    right = np.concatenate([right[t >= 5 * np.pi / 3], right[t <= np.pi / 3]])
-    outline = np.concatenate([right, left])
-    pos = np.concatenate([a, b, outline])
-    kept = [(np.arange(60), True), (60 + np.arange(60), True)]
-    patch = [(120 + np.arange(len(outline))[::-1], True)]  # a patch's boundary runs against the kept one's
+    kept, patch, pos = two_rings_and_their_union()
     plan = zip_plan(kept, pos, patch, pos, 0.1, fill=False)
     assert len(plan) == 2 and not any(closed for _, _, closed in plan)
     zipped = [set(line.tolist()) for line, _, _ in plan]
@@ -116,7 +106,8 @@ def test_a_patch_line_along_two_parts_is_zipped_in_stretches():
 
 def two_rings_and_their_union():
     """Two overlapping unit rings (kept cut loops of two interpenetrating parts) and the outline of their
-    union just outside them (the patch's cut loop), as in the test above."""
+    union just outside them, counter-clockwise (the left ring's left arc, the right's right arc): the
+    patch's cut loop, which runs against the kept ones."""
     t = np.linspace(0, 2 * np.pi, 61)[:-1]
     a = np.stack([-0.9 + np.cos(t), np.sin(t), 0 * t], 1)
     b = np.stack([0.9 + np.cos(t), np.sin(t), 0 * t], 1)
@@ -237,3 +228,37 @@ def test_edges_used_three_times_are_walked_into_the_loop():
     # a path between two ends of the input's boundary stays a path
     cycles, paths = _cycles(np.array([[5, 6], [6, 7], [7, 8]]))
     assert not cycles and [p.tolist() for p in paths] == [[5, 6, 7, 8]]
+
+
+def test_cut_function_bounds_hold_over_each_box_and_big_boxes_are_left_open():
+    spec = GridSpec.unit(40)
+    g = cut_function(ball_region(spec, (0.1, 0.0, -0.05), 0.2))
+    h = spec.voxel_size
+    rng = np.random.default_rng(3)
+    lo = rng.uniform(-0.5, 0.4, (400, 3))
+    size = rng.uniform(0, 5 * h, (400, 3))
+    g_lo, g_hi = g.range_over(lo, lo + size)
+    t = rng.uniform(0, 1, (400, 64, 3))
+    vals = g((lo[:, None] + t * size[:, None]).reshape(-1, 3)).reshape(400, 64)
+    assert (vals.min(axis=1) >= g_lo - 1e-12).all() and (vals.max(axis=1) <= g_hi + 1e-12).all()
+    small = np.isfinite(g_lo)
+    assert 0.1 < small.mean() < 1 and not np.isfinite(g_hi[~small]).any()
+    # the bound is tight enough to decide: boxes far from the cut have a range on one side of 1/2
+    assert ((g_hi < 0.5) | (g_lo > 0.5))[small].mean() > 0.5
+
+
+def test_faces_the_bound_decides_are_decided_as_sampling_would():
+    """The pre-filter (faces whose g range misses 1/2) changes nothing but the time: on a fine surface,
+    cut with every face sampled (the range made useless) and with the range, the cuts are identical."""
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=0.4)
+    spec = GridSpec.unit(48)
+    g = cut_function(ball_region(spec, (0.0, 0.35, 0.1), 0.18))
+    h = spec.voxel_size
+    blind = type(g)(g.values, g.origin, g.spec)
+    object.__setattr__(blind, "range_over", lambda lo, hi: (np.full(len(lo), -np.inf), np.full(len(lo), np.inf)))
+    for inside in (False, True):
+        a = cut_mesh(sphere.vertices, sphere.faces, g, h, keep_inside=inside)
+        b = cut_mesh(sphere.vertices, sphere.faces, blind, h, keep_inside=inside)
+        for k in ("whole", "faces", "face_origin", "vids", "weights", "segments"):
+            np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
+        assert (a.split, a.dropped) == (b.split, b.dropped)

@@ -61,6 +61,30 @@ class CutFunction:
         lo = self.spec.lo + self.origin * h
         return lo, lo + np.array(self.values.shape) * h
 
+    def range_over(self, lo: np.ndarray, hi: np.ndarray, width: int = 4) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds (min, max) of g over each box ``lo``–``hi`` (M,3): trilinear, g stays between the
+        values at the voxel centres round the box. Boxes spanning more than ``width`` centres on an axis
+        get (-inf, inf) (they are sampled instead)."""
+        v = self.values.astype(np.float64)
+        mn, mx = v, v
+        for k in range(3):  # min / max over the next ``width`` centres along each axis (edge-padded)
+            pad = [(0, 0)] * 3
+            pad[k] = (0, width - 1)
+            pm, px = np.pad(mn, pad, mode="edge"), np.pad(mx, pad, mode="edge")
+            n = mn.shape[k]
+            mn = np.minimum.reduce([np.take(pm, np.arange(j, j + n), axis=k) for j in range(width)])
+            mx = np.maximum.reduce([np.take(px, np.arange(j, j + n), axis=k) for j in range(width)])
+        shape = np.array(v.shape)
+        c_lo = np.floor((lo - self.spec.lo) / self.spec.voxel_size - 0.5 - self.origin).astype(np.int64)
+        c_hi = np.floor((hi - self.spec.lo) / self.spec.voxel_size - 0.5 - self.origin).astype(np.int64) + 1
+        c_lo, c_hi = np.clip(c_lo, 0, shape - 1), np.clip(c_hi, 0, shape - 1)
+        small = np.all(c_hi - c_lo < width, axis=1)
+        out_lo, out_hi = np.full(len(lo), -np.inf), np.full(len(lo), np.inf)
+        idx = tuple(c_lo[small].T)
+        # outside the box g is 0, which the clamped window holds (the box's border is 0)
+        out_lo[small], out_hi[small] = mn[idx], mx[idx]
+        return out_lo, out_hi
+
     def __call__(self, points: np.ndarray) -> np.ndarray:
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         out = np.zeros(len(points))
@@ -172,6 +196,13 @@ def cut_mesh(vertices: np.ndarray, faces: np.ndarray, g: CutFunction, h: float, 
     if keep_inside:
         near[:] = True  # the far side is what is dropped: every face is decided
     cand = np.flatnonzero(near)
+    # faces that g cannot bring to the level (its slope times their size is less than the distance from
+    # their first corner's value to it) are decided by that corner alone, without sampling their edges
+    g_lo, g_hi = g.range_over(tri[cand].min(axis=1), tri[cand].max(axis=1))
+    s_lo, s_hi = (g_lo - LEVEL, g_hi - LEVEL) if not keep_inside else (LEVEL - g_hi, LEVEL - g_lo)
+    sure = (s_hi < -1e-9) | (s_lo > 1e-9)
+    far_gone = cand[sure & (s_lo > 1e-9)]
+    cand = cand[~sure]
     ct = tri[cand]
     crosses = np.zeros(len(cand), dtype=bool)
     for k in range(3):
@@ -188,7 +219,7 @@ def cut_mesh(vertices: np.ndarray, faces: np.ndarray, g: CutFunction, h: float, 
                 (np.maximum(s_in.max(axis=1), corner_s[big].max(axis=1)) >= 0)
         crosses[big[spans]] = True
     soup = cand[crosses]
-    gone = cand[~crosses & (corner_s[:, 0] >= 0)]
+    gone = np.concatenate([far_gone, cand[~crosses & (corner_s[:, 0] >= 0)]])
     whole = np.ones(nf, dtype=bool)
     whole[soup] = False
     whole[gone] = False

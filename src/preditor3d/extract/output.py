@@ -241,7 +241,9 @@ def _stats(asset: Asset, cuts: dict[int, PartCut], patch: Patch | None) -> dict:
 
 def _patch(asset: Asset, merged: Field, region: Mask3D, g, kept: Cut, input_vertices: np.ndarray,
            config: ExtractConfig, kept_part: np.ndarray, kept_local: np.ndarray) -> Patch | None:
-    """Decode, simplify, clip to the cut, zip to the kept cut line, and colour the patch."""
+    """Decode, simplify, clip to the cut, zip to the kept cut line, and colour the patch. With the
+    seamless cut and no face count, the patch is simplified last, once zipped (the faces the cut adds
+    and the strip coarsen too; the kept side's copies stay as they are)."""
     from .bake import bake, uv_atlas
     from .simplify import simplify, surface_density
 
@@ -257,7 +259,10 @@ def _patch(asset: Asset, merged: Field, region: Mask3D, g, kept: Cut, input_vert
     density = surface_density(asset.vertices, asset.faces[gone]) if gone.any() else 0.0
     sdf_box = bounding_box(mc_region, pad=3)
     sdf_origin, sdf_grid = np.array([sl.start for sl in sdf_box]), merged.sdf_in(sdf_box)
-    if config.simplify or config.patch_faces is not None:
+    # the artist path decimates once, after the zip (:func:`_simplify_zipped`): the cut line and the
+    # strip then coarsen as well, with the kept side's copies fixed as the open border
+    after = config.seamless and config.simplify and config.patch_faces is None
+    if (config.simplify or config.patch_faces is not None) and not after:
         v, f, err = simplify(v, f, config.patch_faces, config.max_error_voxels * h, density,
                              where=(lambda p: g(p) >= 0.5) if config.seamless else (lambda p: faces_in(region, p)))
     else:
@@ -327,6 +332,11 @@ def _patch(asset: Asset, merged: Field, region: Mask3D, g, kept: Cut, input_vert
         s = np.where(s < 0, n_own + (-1 - s), s)
         s = s[(s[:, 0] != s[:, 1]) & (s[:, 1] != s[:, 2]) & (s[:, 2] != s[:, 0])]
         faces = np.concatenate([pf, s])
+    if after:
+        pv, faces, copy_ids, err, decimated = _simplify_zipped(pv, faces, kept_unit, copy_ids,
+                                                               config.max_error_voxels * h, density)
+        simplified = len(faces)
+        n_own = len(pv)
     unit = np.concatenate([pv, kept_unit[copy_ids]]) if len(copy_ids) else pv
     in_frame = np.concatenate([asset.frame.from_unit(pv), kept_input[copy_ids]]) if len(copy_ids) else \
         asset.frame.from_unit(pv)
@@ -356,9 +366,55 @@ def _patch(asset: Asset, merged: Field, region: Mask3D, g, kept: Cut, input_vert
         colors = color_at(unit)
     lines = {"cut_lines": len(k_lines), "cut_loops": sum(c for _, c in k_lines), "patch_lines": len(p_lines),
              "stretches_zipped": zipped,
-             "cut_loops_zipped": sum(1 for a, c in k_lines if c and id(a) in zipped_ids), "hidden_loops_capped": capped}
+             "cut_loops_zipped": sum(1 for a, c in k_lines if c and id(a) in zipped_ids), "hidden_loops_capped": capped,
+             **({"decimated_after_zip": decimated} if after else {})}
     return Patch(in_frame, faces, uv, texture, colors, source, seam, material_part, err / h, int(inside.sum()),
                  simplified, lines, seam_part.astype(np.int64), seam_local.astype(np.int64))
+
+
+def _keys(points: np.ndarray) -> np.ndarray:
+    """Each point's exact float64 coordinates as one sortable key."""
+    return np.ascontiguousarray(points, dtype=np.float64).view(np.dtype((np.void, 24))).ravel()
+
+
+def _simplify_zipped(own: np.ndarray, faces: np.ndarray, kept_unit: np.ndarray, copy_ids: np.ndarray,
+                     max_error: float, density: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, bool]:
+    """The zipped patch (``own`` vertices, then copies of the kept vertices ``copy_ids``) decimated within
+    ``max_error`` of itself as zipped (the decoded surface clipped to the cut, the strip and the caps;
+    :func:`~.simplify.simplify`, thin parts looked for among the decoded faces only). The copies lie on
+    its open border, which the decimation keeps bit-exact, so they are found again by their exact
+    positions: the seam stays the kept cut line. Returns own
+    vertices, faces (own, then copies), the copies' kept indices, the measured error and whether it was
+    decimated.
+
+    Where a copy did not come back bit-exact (a kept vertex that the fill left inside the patch), the
+    zipped patch is returned as it is (error 0): a heavier patch rather than a crack."""
+    from .simplify import simplify
+
+    copies = kept_unit[copy_ids]
+    v, f, err = simplify(np.concatenate([own, copies]), faces, None, max_error, density,
+                         thin_faces=(faces < len(own)).all(axis=1))
+    ck, vk = _keys(copies), _keys(v)
+    if len(f) >= len(faces) or not np.isin(ck, vk).all():
+        return own, faces, copy_ids, 0.0, False
+    order = np.argsort(ck, kind="stable")
+    pos = np.clip(np.searchsorted(ck[order], vk), 0, max(len(ck) - 1, 0))  # leftmost copy with that key
+    is_copy = (ck[order][pos] == vk) if len(ck) else np.zeros(len(v), bool)
+    # copies at one position (the two sides of a UV seam of the kept mesh, or two parts meeting): the
+    # decimation keeps the order of the vertices it keeps (within a level), so the k-th output vertex there
+    # stands for the k-th copy (where it merged them, the last ones for the last copy)
+    start = pos[is_copy]
+    size = np.searchsorted(ck[order], ck[order], side="right") - np.arange(len(ck))
+    by = np.argsort(start, kind="stable")
+    first = np.searchsorted(start[by], start[by])
+    rank = np.empty(len(start), np.int64)
+    rank[by] = np.arange(len(start)) - first
+    kept_of = order[start + np.minimum(rank, size[start] - 1)]
+    n_own = int((~is_copy).sum())
+    index = np.empty(len(v), np.int64)
+    index[~is_copy] = np.arange(n_own)
+    index[is_copy] = n_own + np.arange(len(start))
+    return v[~is_copy], index[f], copy_ids[kept_of], float(err), True
 
 
 def _patch_mesh(asset: Asset, patch: Patch, gltf: bool) -> trimesh.Trimesh:

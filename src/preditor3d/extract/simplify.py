@@ -222,12 +222,14 @@ def _band(vertices: np.ndarray, faces: np.ndarray, where, rings: int) -> np.ndar
 
 
 def simplify(vertices: np.ndarray, faces: np.ndarray, target: int | None, max_error: float,
-             density: float = 0.0, spacing: float | None = None, where=None, rounds: int = 8
-             ) -> tuple[np.ndarray, np.ndarray, float]:
+             density: float = 0.0, spacing: float | None = None, where=None, rounds: int = 8,
+             thin_faces: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
     """Decimate to ``target`` faces (what was asked, whatever the error), or, with ``target`` None, to
     ``density`` triangles per unit area as far as an error-bounded decimation goes, refined where the
     measured distance to the input surface broke ``max_error``: the decoded faces near such samples are
     decimated again on their own with a finer tolerance (:data:`LEVELS`), at last not at all.
+    ``thin_faces`` (F,) bool: the faces where thin parts are looked for (default all; a zipped patch's
+    strip, skinny and folded where the two cut lines cross, would make the whole seam "thin").
     Returns vertices, faces and the measured distance to the input surface (where ``where`` holds)."""
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
@@ -249,7 +251,8 @@ def simplify(vertices: np.ndarray, faces: np.ndarray, target: int | None, max_er
     label = components(vertices, faces)
     level = np.where(np.bincount(label)[label] <= SMALL_PIECE, len(LEVELS), 0).astype(np.int64)
     if THIN_LEVEL:
-        level[_thin(vertices, faces, THIN_RADIUS * max_error) & (level == 0)] = THIN_LEVEL
+        cand = np.flatnonzero((level == 0) if thin_faces is None else (level == 0) & thin_faces)
+        level[cand[_thin(vertices, faces[cand], THIN_RADIUS * max_error)]] = THIN_LEVEL
     if where is not None and CUT_BAND >= 0:
         level[_band(vertices, faces, where, CUT_BAND)] = len(LEVELS)
     centres: cKDTree | None = None
