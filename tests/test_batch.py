@@ -307,6 +307,21 @@ def test_batch_killed_midway_resumes_without_loss(lib, tmp_path):
     assert not list((out / "manifest").glob("*.pending")) and not list((out / "manifest").glob(".*.tmp"))
 
 
+def test_a_pending_note_left_beside_a_done_entry_goes_on_resume(lib, tmp_path):
+    """A runner killed between writing a job's done entry and dropping its pending note (the kill test's
+    window) leaves both; the next run skips the job and drops the note."""
+    jobs = write_jobs(lib / "pending.jsonl", [recipe("remove", out="p.glb")])
+    out = tmp_path / "out"
+    code, s = run(jobs, out)
+    assert code == 0 and s["counts"]["done"] == 1
+    (job_id,) = manifest(out)
+    (out / "manifest" / f"{job_id}.pending").write_text(json.dumps({"id": job_id, "status": "pending",
+                                                                    "outputs": {"p.glb": {}}}))
+    code, s = run(jobs, out)
+    assert code == 0 and s["counts"]["skipped"] == 1 and s["complete"]
+    assert not list((out / "manifest").glob("*.pending"))
+
+
 def test_ray_runs_a_small_batch(lib, tmp_path):
     ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'preditor3d[ray]')")
     (lib / "no_weights").mkdir(exist_ok=True)

@@ -143,7 +143,11 @@ class Manifest:
     def record(self, entry: dict[str, Any]) -> None:
         """Write a job's finished entry (done or failed) and drop its pending note."""
         self._write(f"{entry['id']}.json", entry)
-        (self.dir / f"{entry['id']}.pending").unlink(missing_ok=True)
+        self.drop_pending(entry["id"])
+
+    def drop_pending(self, job_id: str) -> None:
+        """Drop a job's pending note (its finished entry is written and checked)."""
+        (self.dir / f"{job_id}.pending").unlink(missing_ok=True)
 
     def forget(self, job_id: str) -> None:
         """Drop an entry whose outputs another job has replaced (an older version of a recipe)."""

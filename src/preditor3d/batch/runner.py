@@ -265,6 +265,8 @@ class Runner:
                     self.status[job.id] = "failed"
                     self._fail(job.line, job.id, job.error)
                 elif e and e.get("status") == "done" and man.verify(e) is None:
+                    # a runner killed between writing this entry and dropping its pending note left both
+                    man.drop_pending(job.id)
                     self.counts["skipped"] += 1
                     self.status[job.id] = "skipped"
                 elif e and e.get("status") == "failed" and not self.o.retry_failed:
