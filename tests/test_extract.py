@@ -379,3 +379,51 @@ def _border_vertices(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Vertices on edges used by one face only."""
     edges = trimesh.Trimesh(vertices, faces, process=False).edges_sorted
     return np.unique(edges[trimesh.grouping.group_rows(edges, require_count=1)])
+
+
+def test_an_added_part_pasted_as_signs_only_is_decoded_closed(sphere_case):
+    """An add pasted into the original's field as signs only (+trunc next to -trunc, no band: what the
+    merge writes where the edited field's band misses the original's): the decoded surface must still be
+    closed deep inside the region. Marching cubes masked by the band grown 6-connected skipped the cubes
+    whose sign change lies on their far corner, and the patch had holes there."""
+    asset, spec, field, _ = sphere_case
+    h = spec.voxel_size
+    centres = spec.lo + (np.indices(spec.shape).reshape(3, -1).T + 0.5) * h
+    blob = np.linalg.norm(centres - np.array([0.03, 0.4, 0.02]), axis=1).reshape(spec.shape) < 0.13
+    sdf = field.sdf.copy()
+    sdf[blob] = -field.trunc  # a ball on top, signs only
+    sdf[ndimage.binary_dilation(blob, iterations=2) & ~blob & (sdf > 0)] = field.trunc
+    merged = Field(spec, sdf, field.color, field.trunc)
+    meshes, region = assemble(asset, merged, field, config=ExtractConfig(seamless=True))
+    assert meshes.stats["patch_faces"] > 0 and region.data[blob & (field.sdf > 0)].all()
+    assert not open_edges(list(meshes.values()), tol=1e-9)
+
+
+def test_simplify_zipped_sets_aside_the_faces_round_a_copy_inside_the_patch():
+    """A copy of a kept vertex that the fill left inside the patch (not on its open border) would be
+    decimated away: the faces round it are set aside and put back, so the patch is still decimated and
+    every copy comes back bit-exact."""
+    from preditor3d.extract.output import _simplify_zipped
+
+    ball = trimesh.creation.icosphere(4, 0.4)
+    v = np.asarray(ball.vertices)
+    faces = np.asarray(ball.faces)[(v[ball.faces][:, :, 1] > 0.25).all(axis=1)]
+    used = np.unique(faces)
+    v, faces = v[used], np.searchsorted(used, faces)
+    rim = _border_vertices(v, faces)
+    inner = int(np.argmax(v[:, 1]))  # the cap's top: inside the patch
+    copies = np.concatenate([rim, [inner]])
+    own_ids = np.setdiff1d(np.arange(len(v)), copies)
+    new_index = np.empty(len(v), np.int64)
+    new_index[own_ids] = np.arange(len(own_ids))
+    new_index[copies] = len(own_ids) + np.arange(len(copies))
+    kept_unit, copy_ids = v[copies], np.arange(len(copies))
+    h = 0.02
+    own, f, ids, err, done = _simplify_zipped(v[own_ids], new_index[faces], kept_unit, copy_ids, 0.5 * h, 0.0)
+    assert done and len(f) < 0.5 * len(faces) and 0 < err <= 0.5 * h
+    assert sorted(ids) == sorted(copy_ids)
+    out = np.concatenate([own, kept_unit[ids]])
+    assert {p.tobytes() for p in out[len(own):]} == {p.tobytes() for p in v[copies]}
+    top = len(own) + int(np.flatnonzero(ids == len(rim))[0])  # the inner copy, now inside again
+    assert set(_border_vertices(out, f)) == set(range(len(own), len(out))) - {top}
+    assert len(open_edges([trimesh.Trimesh(out, f, process=False)], 1e-12)) == len(rim)  # no hole round it

@@ -262,3 +262,42 @@ def test_faces_the_bound_decides_are_decided_as_sampling_would():
         for k in ("whole", "faces", "face_origin", "vids", "weights", "segments"):
             np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
         assert (a.split, a.dropped) == (b.split, b.dropped)
+
+
+def test_a_coarser_cut_still_tiles_without_t_junctions_and_stays_fine_where_asked():
+    """``max_edge`` = 2 voxels: fewer, longer cut-line edges (the zip strip takes about one triangle
+    each), the two sides still tile the surface and close up bit for bit, and the faces the cut does not
+    reach are the input's own; near ``fine_near`` points the cut line is as fine as with one voxel."""
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.4)
+    spec = GridSpec.unit(40)
+    h = spec.voxel_size
+    g = cut_function(ball_region(spec, (0.0, 0.4, 0.0), 0.15))
+    fine = cut_mesh(sphere.vertices, sphere.faces, g, h)
+    out = cut_mesh(sphere.vertices, sphere.faces, g, h, max_edge=2 * h)
+    inn = cut_mesh(sphere.vertices, sphere.faces, g, h, keep_inside=True, max_edge=2 * h)
+    a, b = pieces(sphere.vertices, sphere.faces, out), pieces(sphere.vertices, sphere.faces, inn)
+    np.testing.assert_allclose(a.area + b.area, sphere.area, rtol=1e-9)
+    assert len(open_edges([a], 1e-12)) == len(out.segments)
+    assert not open_edges([a, b], 1e-12)  # no T-junction, the split points agree bit for bit
+    np.testing.assert_array_equal(out.whole, fine.whole)  # the same faces kept untouched
+    assert out.split == fine.split and len(out.segments) < 0.75 * len(fine.segments)
+    seg = a.vertices[out.segments]
+    assert np.linalg.norm(seg[:, 0] - seg[:, 1], axis=1).max() < 2 * h * np.sqrt(2)
+    np.testing.assert_allclose(g(a.vertices[np.unique(out.segments)]), 0.5, atol=0.1)
+    # one voxel near the given points (one side of the cut line), two elsewhere; both sides still agree
+    fine_pieces = pieces(sphere.vertices, sphere.faces, fine)
+    pts = fine_pieces.vertices[np.unique(fine.segments)]
+    near = pts[pts[:, 0] > 0.05]
+    kw = {"max_edge": 2 * h, "fine_near": near, "fine_radius": h}
+    mixed = cut_mesh(sphere.vertices, sphere.faces, g, h, **kw)
+    m = pieces(sphere.vertices, sphere.faces, mixed)
+    m_in = pieces(sphere.vertices, sphere.faces, cut_mesh(sphere.vertices, sphere.faces, g, h, keep_inside=True, **kw))
+    assert not open_edges([m, m_in], 1e-12)
+
+    def count(piece, cut):  # cut-line edges on the fine side (x > 0.1), and elsewhere
+        right = piece.vertices[cut.segments].mean(axis=1)[:, 0] > 0.1
+        return int(right.sum()), int((~right).sum())
+
+    assert count(m, mixed)[0] == count(fine_pieces, fine)[0]
+    assert count(m, mixed)[1] < count(fine_pieces, fine)[1], (count(a, out), count(m, mixed), count(fine_pieces, fine))
+    assert len(out.segments) < len(mixed.segments) < len(fine.segments)

@@ -179,9 +179,23 @@ def _inner_bary(n: int = 10) -> np.ndarray:
 
 
 def cut_mesh(vertices: np.ndarray, faces: np.ndarray, g: CutFunction, h: float, keep_inside: bool = False,
-             max_rounds: int = 14) -> Cut:
+             max_rounds: int = 14, max_edge: float | None = None, fine_near: np.ndarray | None = None,
+             fine_radius: float | None = None) -> Cut:
     """Clip a mesh (unit-frame ``vertices``) to g < 1/2 (``keep_inside``: g > 1/2), refining the faces
-    that the cut crosses to edges of at most ``h`` near it."""
+    that the cut crosses to edges of at most ``max_edge`` (default ``h``) near it; g is sampled every
+    ≤ h/2 whatever ``max_edge`` is. Within ``fine_radius`` (default 3 h) of the points ``fine_near``
+    (P,3) (the input's own open boundary, where the cut lines end and the zip needs them as fine as
+    the patch's) edges are refined to ``h`` all the same. Whether an edge is split depends on the
+    edge alone (its end points, and its midpoint for ``fine_near``), so neighbours always agree."""
+    max_edge = h if max_edge is None else max(float(max_edge), h)
+    fine_tree = cKDTree(fine_near) if fine_near is not None and len(fine_near) and max_edge > h else None
+    radius = 3.0 * h if fine_radius is None else float(fine_radius)
+
+    def limit_at(points: np.ndarray) -> np.ndarray:  # the longest edge left unsplit, by position
+        out = np.full(len(points), max_edge)
+        if fine_tree is not None and len(points):
+            out[np.isfinite(fine_tree.query(points, distance_upper_bound=radius)[0])] = h
+        return out
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     sign = -1.0 if keep_inside else 1.0
@@ -212,7 +226,8 @@ def cut_mesh(vertices: np.ndarray, faces: np.ndarray, g: CutFunction, h: float, 
         crosses |= (elo < 0) & (ehi >= 0)
     corner_s = s_of(ct.reshape(-1, 3)).reshape(-1, 3)
     inner = _inner_bary()
-    big = np.flatnonzero(~crosses & (np.linalg.norm(ct - np.roll(ct, 1, axis=1), axis=2).max(axis=1) > h))
+    face_limit = limit_at(ct.reshape(-1, 3)).reshape(-1, 3).min(axis=1) if len(ct) else np.zeros(0)
+    big = np.flatnonzero(~crosses & (np.linalg.norm(ct - np.roll(ct, 1, axis=1), axis=2).max(axis=1) > face_limit))
     if len(big):
         s_in = s_of(np.einsum("pk,tkd->tpd", inner, ct[big]).reshape(-1, 3)).reshape(len(big), -1)
         spans = (np.minimum(s_in.min(axis=1), corner_s[big].min(axis=1)) < 0) & \
@@ -232,14 +247,17 @@ def cut_mesh(vertices: np.ndarray, faces: np.ndarray, g: CutFunction, h: float, 
             break
         split = np.zeros((len(f), 3), dtype=bool)
         length = np.linalg.norm(p - np.roll(p, -1, axis=1), axis=2)  # edge k: corner k → k+1
+        a, c = _canon(p.reshape(-1, 3), np.roll(p, -1, axis=1).reshape(-1, 3))
+        mid_p = (0.5 * (a + c)).reshape(-1, 3, 3)  # order-free: a + c is exact under swapping
+        limit = limit_at(mid_p.reshape(-1, 3)).reshape(-1, 3)
         for k in range(3):
             elo, ehi = _edge_span(g, p[:, k], p[:, (k + 1) % 3], h)
             if keep_inside:
                 elo, ehi = -ehi, -elo
-            split[:, k] = (elo < 0) & (ehi >= 0) & (length[:, k] > h)
+            split[:, k] = (elo < 0) & (ehi >= 0) & (length[:, k] > limit[:, k])
         code = split[:, 0] * 1 + split[:, 1] * 2 + split[:, 2] * 4
         insert_at = np.full(len(f), -1)
-        cand_in = np.flatnonzero((code == 0) & (length.max(axis=1) > h))
+        cand_in = np.flatnonzero((code == 0) & (length > limit).any(axis=1))
         if len(cand_in):
             s_in = s_of(np.einsum("pk,tkd->tpd", inner, p[cand_in]).reshape(-1, 3)).reshape(len(cand_in), -1)
             s_c = s_of(p[cand_in].reshape(-1, 3)).reshape(-1, 3)
@@ -252,8 +270,6 @@ def cut_mesh(vertices: np.ndarray, faces: np.ndarray, g: CutFunction, h: float, 
         code[insert_at >= 0] = 8
         if not (code != 0).any():
             break
-        a, c = _canon(p.reshape(-1, 3), np.roll(p, -1, axis=1).reshape(-1, 3))
-        mid_p = (0.5 * (a + c)).reshape(-1, 3, 3)  # order-free: a + c is exact under swapping
         mid_b = 0.5 * (b + np.roll(b, -1, axis=1))
         ins = np.clip(insert_at, 0, None)
         in_p = np.einsum("tk,tkd->td", inner[ins], p)
@@ -470,8 +486,9 @@ def _runs(kept, kept_pos, patch, patch_pos, max_distance, used_k, used_p, tree, 
           ) -> list[tuple[np.ndarray, np.ndarray, bool]]:
     """A patch line that runs along several kept lines (separate input parts the decoded surface joins),
     zipped stretch by stretch: each run of its points nearest one kept line to the stretch of that line
-    between the run's ends (each kept point zipped once; the junctions between parts are left to
-    :func:`_fill`)."""
+    between the run's ends (each kept edge zipped once, two stretches may meet at a kept point: on a
+    kept line coarser than the patch's, the ends of neighbouring runs often have the same nearest kept
+    point; the junctions between parts are left to :func:`_fill`)."""
     kidx = np.concatenate([np.arange(len(a)) for a, _ in kept])
     taken = [np.zeros(len(a), bool) for a, _ in kept]
     out = []
@@ -505,9 +522,10 @@ def _runs(kept, kept_pos, patch, patch_pos, max_distance, used_k, used_p, tree, 
                 span = np.arange(i0, i1 + 1)
             else:
                 continue
-            if len(span) < 2 or len(span) > 3 * len(run) + 4 or 3 * len(span) + 4 < len(run) or taken[k][span].any():
+            if len(span) < 2 or len(span) > 3 * len(run) + 4 or 3 * len(span) + 4 < len(run) or \
+                    taken[k][span[:-1]].any():
                 continue
-            taken[k][span] = True
+            taken[k][span[:-1]] = True  # its edges (span[i] → span[i+1]): two stretches may share an end point
             used_k_line = line[span]
             out.append((used_k_line, q[run], False))
     return out

@@ -32,9 +32,13 @@ def marching_cubes(field: Field, region: np.ndarray | None = None, colors: bool 
         d = inside[tuple(a)] != inside[tuple(b)]
         jump[tuple(a)] |= d
         jump[tuple(b)] |= d
-    mask = ndimage.binary_dilation((np.abs(sdf) < field.trunc) | jump, iterations=1)
+    # dilated by a full 3×3×3 step: scikit-image reads a cube's mask at its first corner only, so a cube
+    # whose sign change lies on its far edge or diagonal (where a merge pasted +trunc next to -trunc)
+    # would be skipped with a 6-connected step (a hole deep inside the patch)
+    cube = np.ones((3, 3, 3), bool)
+    mask = ndimage.binary_dilation((np.abs(sdf) < field.trunc) | jump, structure=cube)
     if region is not None:
-        mask &= ndimage.binary_dilation(region[box], iterations=1)
+        mask &= ndimage.binary_dilation(region[box], structure=cube)
     if not mask.any() or sdf[mask].min() >= 0 or sdf[mask].max() <= 0:
         return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), process=False)
     verts, faces, _, _ = measure.marching_cubes(sdf, level=0.0, spacing=(h, h, h), mask=mask,

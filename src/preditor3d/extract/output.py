@@ -160,6 +160,10 @@ class Assembled(dict):
 
 
 PATCH_NAME = "edited_region"
+#: The cut refines the faces it crosses (kept and decoded alike) to edges of at most this many voxels
+#: (one voxel within 3 of the input's own open boundary, where cut lines end): the zip strip takes about
+#: one triangle per cut-line edge, so a finer cut line only weighs the patch down.
+CUT_EDGE_VOXELS = 2.0
 
 
 def assemble(asset: Asset, merged: Field, original: Field, keep_original: bool = True, gltf: bool = True,
@@ -184,8 +188,10 @@ def assemble(asset: Asset, merged: Field, original: Field, keep_original: bool =
     v_off = np.concatenate([[0], np.cumsum(v_counts)])
     f_off = np.concatenate([[0], np.cumsum(f_counts)])
     input_vertices = np.concatenate([np.asarray(p.mesh.vertices, np.float64) for p in asset.parts])
+    fine = np.zeros((0, 3))
     if config.seamless:
-        kept = cut_mesh(asset.vertices, asset.faces, g, h)
+        fine = _open_boundary_points(asset.vertices, asset.faces, g, h)
+        kept = cut_mesh(asset.vertices, asset.faces, g, h, max_edge=CUT_EDGE_VOXELS * h, fine_near=fine)
     else:  # the old cut: faces whose centroid lies in the region go, nothing is split
         whole = ~faces_in(region, face_centroids(asset.vertices, asset.faces))
         kept = Cut(len(asset.vertices), whole, np.zeros((0, 3), np.int64), np.zeros(0, np.int64),
@@ -218,7 +224,7 @@ def assemble(asset: Asset, merged: Field, original: Field, keep_original: bool =
     gid = np.arange(nv)
     kept_part = np.concatenate([np.searchsorted(v_off, gid, side="right") - 1, new_part]).astype(np.int64)
     kept_local = np.concatenate([gid - v_off[kept_part[:nv]], local_new]).astype(np.int64)
-    patch = _patch(asset, merged, region, g, kept, input_vertices, config, kept_part, kept_local)
+    patch = _patch(asset, merged, region, g, kept, input_vertices, config, kept_part, kept_local, fine)
     if patch is not None and len(patch.faces):
         out.patch = patch
         out[PATCH_NAME] = _patch_mesh(asset, patch, gltf)
@@ -240,10 +246,12 @@ def _stats(asset: Asset, cuts: dict[int, PartCut], patch: Patch | None) -> dict:
 
 
 def _patch(asset: Asset, merged: Field, region: Mask3D, g, kept: Cut, input_vertices: np.ndarray,
-           config: ExtractConfig, kept_part: np.ndarray, kept_local: np.ndarray) -> Patch | None:
+           config: ExtractConfig, kept_part: np.ndarray, kept_local: np.ndarray, fine: np.ndarray
+           ) -> Patch | None:
     """Decode, simplify, clip to the cut, zip to the kept cut line, and colour the patch. With the
     seamless cut and no face count, the patch is simplified last, once zipped (the faces the cut adds
-    and the strip coarsen too; the kept side's copies stay as they are)."""
+    and the strip coarsen too; the kept side's copies stay as they are). ``fine``: points of the input's
+    open boundary, where the patch's cut is refined to a voxel like the kept one."""
     from .bake import bake, uv_atlas
     from .simplify import simplify, surface_density
 
@@ -269,7 +277,8 @@ def _patch(asset: Asset, merged: Field, region: Mask3D, g, kept: Cut, input_vert
         err = 0.0
     simplified = len(f)
     if config.seamless:
-        pc = cut_mesh(v, f, g, h, keep_inside=True)
+        pc = cut_mesh(v, f, g, h, keep_inside=True, max_edge=CUT_EDGE_VOXELS * h,
+                      fine_near=fine)
         pv = pc.positions(v)
         pf = np.concatenate([f[pc.whole], pc.faces])
         segs = pc.segments
@@ -289,7 +298,9 @@ def _patch(asset: Asset, merged: Field, region: Mask3D, g, kept: Cut, input_vert
     tol = 1e-9
     k_lines = chains(kept.segments, kept_unit, tol)
     p_lines = chains(segs, pv, tol)
-    plan = zip_plan(k_lines, kept_unit, p_lines, pv, 1.5 * h)
+    # lines within a voxel and a half, plus half the longest cut-line edge beyond one voxel (the points
+    # of one line may fall midway between those of the other)
+    plan = zip_plan(k_lines, kept_unit, p_lines, pv, (1.5 + 0.5 * (CUT_EDGE_VOXELS - 1)) * h, cap_size=2 * h)
     strip, copies = [], {}
     for a, q, closed in plan:
         for tri in zip_lines(kept_unit[a], pv[q], closed):
@@ -372,6 +383,31 @@ def _patch(asset: Asset, merged: Field, region: Mask3D, g, kept: Cut, input_vert
                  simplified, lines, seam_part.astype(np.int64), seam_local.astype(np.int64))
 
 
+def _open_boundary_points(vertices: np.ndarray, faces: np.ndarray, g, h: float, weld: float = 1e-9
+                          ) -> np.ndarray:
+    """Points every ≤ h/2 along the input's own open boundary edges near the cut (unit frame; vertices
+    within ``weld`` are one, so UV seams are not boundary): there the cut is refined to a voxel."""
+    lo, hi = g.bounds
+    near = np.all((vertices[faces].max(axis=1) > lo - 4 * h) & (vertices[faces].min(axis=1) < hi + 4 * h), axis=1)
+    f = faces[near]
+    if not len(f):
+        return np.zeros((0, 3))
+    ids, local = np.unique(f, return_inverse=True)
+    _, pid = np.unique(np.round(vertices[ids] / weld).astype(np.int64), axis=0, return_inverse=True)
+    pid = pid.ravel()[local.reshape(f.shape)]
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    key = np.sort(np.concatenate([pid[:, [0, 1]], pid[:, [1, 2]], pid[:, [2, 0]]]), axis=1)
+    _, first, count = np.unique(key, axis=0, return_index=True, return_counts=True)
+    e = e[first[count == 1]]
+    if not len(e):
+        return np.zeros((0, 3))
+    a, b = vertices[e[:, 0]], vertices[e[:, 1]]
+    n = np.ceil(np.linalg.norm(b - a, axis=1) / (0.5 * h)).astype(np.int64) + 1
+    row = np.repeat(np.arange(len(e)), n)
+    t = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) / np.repeat(np.maximum(n - 1, 1), n)
+    return a[row] + t[:, None] * (b[row] - a[row])
+
+
 def _keys(points: np.ndarray) -> np.ndarray:
     """Each point's exact float64 coordinates as one sortable key."""
     return np.ascontiguousarray(points, dtype=np.float64).view(np.dtype((np.void, 24))).ravel()
@@ -388,13 +424,24 @@ def _simplify_zipped(own: np.ndarray, faces: np.ndarray, kept_unit: np.ndarray, 
     decimated.
 
     Where a copy did not come back bit-exact (a kept vertex that the fill left inside the patch), the
-    zipped patch is returned as it is (error 0): a heavier patch rather than a crack."""
+    faces round it are set aside, the rest decimated again (their ring now open border, kept bit-exact)
+    and the faces put back (:func:`_put_back`); where even that fails, the zipped patch is returned as
+    it is (error 0): a heavier patch rather than a crack."""
     from .simplify import simplify
 
     copies = kept_unit[copy_ids]
-    v, f, err = simplify(np.concatenate([own, copies]), faces, None, max_error, density,
-                         thin_faces=(faces < len(own)).all(axis=1))
+    every = np.concatenate([own, copies])
+    thin = (faces < len(own)).all(axis=1)
+    v, f, err = simplify(every, faces, None, max_error, density, thin_faces=thin)
     ck, vk = _keys(copies), _keys(v)
+    lost = ~np.isin(ck, vk)
+    if lost.any():  # again with the faces round those copies set aside (their ring becomes open border)
+        ring = np.isin(faces, len(own) + np.flatnonzero(lost)).any(axis=1)
+        v, f, err = simplify(every, faces[~ring], None, max_error, density, thin_faces=thin[~ring])
+        v, f = _put_back(v, f, every, faces[ring])
+        if v is None:
+            return own, faces, copy_ids, 0.0, False
+        vk = _keys(v)
     if len(f) >= len(faces) or not np.isin(ck, vk).all():
         return own, faces, copy_ids, 0.0, False
     order = np.argsort(ck, kind="stable")
@@ -415,6 +462,25 @@ def _simplify_zipped(own: np.ndarray, faces: np.ndarray, kept_unit: np.ndarray, 
     index[~is_copy] = np.arange(n_own)
     index[is_copy] = n_own + np.arange(len(start))
     return v[~is_copy], index[f], copy_ids[kept_of], float(err), True
+
+
+def _put_back(v: np.ndarray, f: np.ndarray, every: np.ndarray, faces: np.ndarray
+              ) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Faces (indexing ``every``) added back to a decimated mesh ``v``, ``f``: their corners found in ``v``
+    by exact position (the decimation kept them, on its open border), those it dropped appended. (None,
+    None) where a corner is not found once and only once."""
+    ids = np.unique(faces)
+    vk, want = _keys(v), _keys(every[ids])
+    order = np.argsort(vk, kind="stable")
+    lo = np.searchsorted(vk[order], want, side="left")
+    hi = np.searchsorted(vk[order], want, side="right")
+    if (hi - lo > 1).any() or len(np.unique(want)) < len(want):
+        return None, None
+    found = hi > lo
+    where = np.empty(len(ids), np.int64)
+    where[found] = order[lo[found]]
+    where[~found] = len(v) + np.arange(int((~found).sum()))
+    return np.concatenate([v, every[ids[~found]]]), np.concatenate([f, where[np.searchsorted(ids, faces)]])
 
 
 def _patch_mesh(asset: Asset, patch: Patch, gltf: bool) -> trimesh.Trimesh:
