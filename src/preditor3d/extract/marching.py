@@ -21,8 +21,8 @@ def marching_cubes(field: Field, region: np.ndarray | None = None, colors: bool 
     if box is None:
         return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), process=False)
     sdf = field.sdf_in(box)
-    # the band, and every sign change (where a merge put +trunc next to -trunc there is a surface too,
-    # outside any band: without it the patch would have holes there)
+    # every sign change between neighbours (also where a merge put +trunc next to -trunc, outside any
+    # band): a cube that holds a surface has two edge-adjacent corners of opposite signs
     inside = sdf < 0
     jump = np.zeros_like(inside)
     for axis in range(3):
@@ -32,13 +32,13 @@ def marching_cubes(field: Field, region: np.ndarray | None = None, colors: bool 
         d = inside[tuple(a)] != inside[tuple(b)]
         jump[tuple(a)] |= d
         jump[tuple(b)] |= d
-    # dilated by a full 3×3×3 step: scikit-image reads a cube's mask at its first corner only, so a cube
-    # whose sign change lies on its far edge or diagonal (where a merge pasted +trunc next to -trunc)
-    # would be skipped with a 6-connected step (a hole deep inside the patch)
-    cube = np.ones((3, 3, 3), bool)
-    mask = ndimage.binary_dilation((np.abs(sdf) < field.trunc) | jump, structure=cube)
+    # dilated by a full 3×3×3 step: scikit-image reads a cube's mask at its first corner only, which is
+    # within one such step of every corner of its cube (a 6-connected step skipped cubes whose sign change
+    # lies on their far edge: holes deep inside a patch); cubes without a sign change give nothing, so
+    # the band itself is not needed
+    mask = ndimage.maximum_filter(jump, size=3)  # the 3×3×3 dilation, as three 1-D passes
     if region is not None:
-        mask &= ndimage.binary_dilation(region[box], structure=cube)
+        mask &= ndimage.maximum_filter(region[box], size=3)
     if not mask.any() or sdf[mask].min() >= 0 or sdf[mask].max() <= 0:
         return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), process=False)
     verts, faces, _, _ = measure.marching_cubes(sdf, level=0.0, spacing=(h, h, h), mask=mask,
