@@ -408,32 +408,27 @@ def _open_boundary_points(vertices: np.ndarray, faces: np.ndarray, g, h: float, 
     return a[row] + t[:, None] * (b[row] - a[row])
 
 
-def _keys(points: np.ndarray) -> np.ndarray:
-    """Each point's exact float64 coordinates as one sortable key."""
-    return np.ascontiguousarray(points, dtype=np.float64).view(np.dtype((np.void, 24))).ravel()
-
-
 def _simplify_zipped(own: np.ndarray, faces: np.ndarray, kept_unit: np.ndarray, copy_ids: np.ndarray,
                      max_error: float, density: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, bool]:
     """The zipped patch (``own`` vertices, then copies of the kept vertices ``copy_ids``) decimated within
     ``max_error`` of itself as zipped (the decoded surface clipped to the cut, the strip and the caps;
     :func:`~.simplify.simplify`, thin parts looked for among the decoded faces only). The copies lie on
     its open border, which the decimation keeps bit-exact, so they are found again by their exact
-    positions: the seam stays the kept cut line. Returns own
-    vertices, faces (own, then copies), the copies' kept indices, the measured error and whether it was
-    decimated.
+    positions: the seam stays the kept cut line. Returns own vertices, faces (own, then copies), the
+    copies' kept indices, the measured error and whether it was decimated.
 
     Where a copy did not come back bit-exact (a kept vertex that the fill left inside the patch), the
     faces round it are set aside, the rest decimated again (their ring now open border, kept bit-exact)
     and the faces put back (:func:`_put_back`); where even that fails, the zipped patch is returned as
     it is (error 0): a heavier patch rather than a crack."""
+    from .simplify import exact_keys
     from .simplify import simplify
 
     copies = kept_unit[copy_ids]
     every = np.concatenate([own, copies])
     thin = (faces < len(own)).all(axis=1)
     v, f, err = simplify(every, faces, None, max_error, density, thin_faces=thin)
-    ck, vk = _keys(copies), _keys(v)
+    ck, vk = exact_keys(copies), exact_keys(v)
     lost = ~np.isin(ck, vk)
     if lost.any():  # again with the faces round those copies set aside (their ring becomes open border)
         ring = np.isin(faces, len(own) + np.flatnonzero(lost)).any(axis=1)
@@ -441,7 +436,7 @@ def _simplify_zipped(own: np.ndarray, faces: np.ndarray, kept_unit: np.ndarray, 
         v, f = _put_back(v, f, every, faces[ring])
         if v is None:
             return own, faces, copy_ids, 0.0, False
-        vk = _keys(v)
+        vk = exact_keys(v)
     if len(f) >= len(faces) or not np.isin(ck, vk).all():
         return own, faces, copy_ids, 0.0, False
     order = np.argsort(ck, kind="stable")
@@ -469,8 +464,10 @@ def _put_back(v: np.ndarray, f: np.ndarray, every: np.ndarray, faces: np.ndarray
     """Faces (indexing ``every``) added back to a decimated mesh ``v``, ``f``: their corners found in ``v``
     by exact position (the decimation kept them, on its open border), those it dropped appended. (None,
     None) where a corner is not found once and only once."""
+    from .simplify import exact_keys
+
     ids = np.unique(faces)
-    vk, want = _keys(v), _keys(every[ids])
+    vk, want = exact_keys(v), exact_keys(every[ids])
     order = np.argsort(vk, kind="stable")
     lo = np.searchsorted(vk[order], want, side="left")
     hi = np.searchsorted(vk[order], want, side="right")

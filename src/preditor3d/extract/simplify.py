@@ -139,14 +139,20 @@ LEVELS = (3.0, 1.0, 0.5)
 REFINE_RADIUS = 3.0
 
 
+def exact_keys(points: np.ndarray) -> np.ndarray:
+    """Each point's exact float64 coordinates as one sortable key (borders that a decimation keeps
+    bit-exact are found again by them)."""
+    return np.ascontiguousarray(points, dtype=np.float64).view(np.dtype((np.void, 24))).ravel()
+
+
 def _weld(parts: list[tuple[np.ndarray, np.ndarray]], shared: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Meshes that meet along kept borders, made one: vertices exactly at one of ``shared`` (M,3) become
     one vertex (each decimation keeps its open border bit-exact)."""
-    key = np.ascontiguousarray(shared).view(np.dtype((np.void, 24))).ravel()
+    key = exact_keys(shared)
     out_v, out_f, offset = [shared], [], len(shared)
     order = np.argsort(key)
     for v, f in parts:
-        k = np.ascontiguousarray(v).view(np.dtype((np.void, 24))).ravel()
+        k = exact_keys(v)
         pos = np.clip(np.searchsorted(key[order], k), 0, max(len(key) - 1, 0))
         hit = (key[order][pos] == k) if len(key) else np.zeros(len(k), bool)
         idx = np.where(hit, order[pos] if len(key) else 0, 0)
