@@ -66,14 +66,10 @@ class CutFunction:
         values at the voxel centres round the box. Boxes spanning more than ``width`` centres on an axis
         get (-inf, inf) (they are sampled instead)."""
         v = self.values.astype(np.float64)
-        mn, mx = v, v
-        for k in range(3):  # min / max over the next ``width`` centres along each axis (edge-padded)
-            pad = [(0, 0)] * 3
-            pad[k] = (0, width - 1)
-            pm, px = np.pad(mn, pad, mode="edge"), np.pad(mx, pad, mode="edge")
-            n = mn.shape[k]
-            mn = np.minimum.reduce([np.take(pm, np.arange(j, j + n), axis=k) for j in range(width)])
-            mx = np.maximum.reduce([np.take(px, np.arange(j, j + n), axis=k) for j in range(width)])
+        # min / max over the next ``width`` centres along each axis (edge-padded): the window of each
+        # voxel starts at it
+        mn = ndimage.minimum_filter(v, size=width, mode="nearest", origin=-(width // 2))
+        mx = ndimage.maximum_filter(v, size=width, mode="nearest", origin=-(width // 2))
         shape = np.array(v.shape)
         c_lo = np.floor((lo - self.spec.lo) / self.spec.voxel_size - 0.5 - self.origin).astype(np.int64)
         c_hi = np.floor((hi - self.spec.lo) / self.spec.voxel_size - 0.5 - self.origin).astype(np.int64) + 1
