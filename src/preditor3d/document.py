@@ -448,20 +448,19 @@ def _add_patch(asset: Asset, assembled, doc: Document, sources: list[Source | No
     skinned = any(m[0] != "static" for m in motion.values())
     positions = patch.vertices.astype(np.float64).copy()
     frame = np.broadcast_to(np.eye(3), (len(positions), 3, 3)).copy()  # input frame -> patch frame, per vertex
-    # one animated node carries every part the patch replaces, and it is no skin's joint: the patch hangs
-    # under it (a rigid child moves exactly as its parent, and the node stays a plain node in every tool)
-    carriers = {what for kind, what in motion.values()}
-    joint_nodes = {j for skin in gltf.skins for j in skin.joints}
-    # rigid parts that all hang under one node (the robot's Head_2/3/4 under Head_1, itself under the Head
-    # bone): the patch becomes their sibling, so it moves as they do and imports like them everywhere
-    own_parents = {par.get(sources[k].node) for k, m in motion.items() if m[0] == "rigid"}
+    # rigid parts only: where they all hang under one node (the robot's Head_2/3/4 under Head_1, itself
+    # under the Head bone) the patch becomes their sibling, so it moves as they do and imports like them
+    # everywhere; else, where one animated node that is no skin's joint carries them all, it hangs under
+    # that one (a rigid child moves exactly as its parent, and the node stays a plain node in every tool)
     parent = None
-    if skinned and all(kind == "rigid" for kind, _ in motion.values()) and len(own_parents) == 1 and \
-            None not in own_parents:
-        parent = own_parents.pop()
-    elif skinned and all(kind == "rigid" for kind, _ in motion.values()) and len(carriers) == 1 and \
-            not carriers & joint_nodes:
-        parent = carriers.pop()
+    if skinned and all(kind == "rigid" for kind, _ in motion.values()):
+        own_parents = {par.get(sources[k].node) for k in motion}
+        carriers = {what for _, what in motion.values()}
+        joint_nodes = {j for skin in gltf.skins for j in skin.joints}
+        if len(own_parents) == 1 and None not in own_parents:
+            parent = own_parents.pop()
+        elif len(carriers) == 1 and not carriers & joint_nodes:
+            parent = carriers.pop()
     if parent is not None:
         inv = np.linalg.inv(world[parent])
         positions = positions @ inv[:3, :3].T + inv[:3, 3]
@@ -627,7 +626,8 @@ def _target_names(mesh) -> list | None:
 def _patch_targets(asset: Asset, patch, doc: Document, sources: list, originals: dict, cuts: dict,
                    src_part: np.ndarray, src_local: np.ndarray, frame: np.ndarray, world: dict):
     """Morph targets for the patch, so the input's shape keys move the edited region too: (targets, the
-    mesh's default weights, its ``extras.targetNames``, the node whose weights the clips animate), or None when no part the patch comes from has any.
+    mesh's default weights, its ``extras.targetNames``, the node whose weights the clips animate), or
+    None when no part the patch comes from has any.
 
     Each patch vertex takes the delta of its source vertex (``patch.source``, the vertex its skin comes
     from; a copy along the seam takes its kept twin's own, interpolated delta, so the seam stays closed

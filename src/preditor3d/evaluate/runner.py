@@ -347,9 +347,10 @@ _OUTER_DIRECTIONS = np.concatenate([np.eye(3), -np.eye(3), np.array(np.meshgrid(
 def outer_samples(refs: dict[str, Any], spec, reach: float = 1.5) -> np.ndarray:
     """The ground truth's surface samples that lie on its outer surface: those with the outside of the
     truth (its field more than a quarter voxel out) within ``reach`` voxels in one of 14 directions.
-    Faces buried in the mesh (a part's base sunk into the body it is added to, a replaced part's inner shell) are left out: no
-    view sees them and no field can hold them, so they are no reconstruction's error. (A test on the
-    field's value alone keeps them: its magnitude is the distance to the nearest face, buried or not.)"""
+    Faces buried in the mesh (a part's base sunk into the body it is added to, a replaced part's inner
+    shell) are left out: no view sees them and no field can hold them, so they are no reconstruction's
+    error. (A test on the field's value alone keeps them: its magnitude is the distance to the nearest
+    face, buried or not.)"""
     from ..fields.cache import cached_field
     from ..fields.grid import trilinear
 
