@@ -61,12 +61,13 @@ def test_ablation_table_lists_every_run(scores):
 
 def test_score_reconstruction_fit_beats_the_hull_on_an_added_ball(tmp_path):
     """A ball added on top of the truck: fit's region is closer to the truth than carving's hull, on the
-    editing grid and from novel views (45°, from above); visibility and colour lifting both find it."""
+    editing grid and from novel views (45°, from above); visibility and colour lifting both find it. At
+    A = 128, the bench's grid: at 64 the discs' ball is a voxel coarse and carving's box wins from above."""
     from preditor3d.evaluate.runner import run_reconstruction_bench
     from preditor3d.gtedit.shapes import make_shape_cases
 
     case = load_case(make_shape_cases(tmp_path, meshes=["truck"], shapes=("sphere",), size=128)[0].dir)
-    recon, rows = run_reconstruction_bench([case], resolution=64, figure_cases=1)
+    recon, rows = run_reconstruction_bench([case], resolution=128, figure_cases=1)
     carve, fit = (next(r for r in recon if r.reconstruct == b) for b in ("carve", "fit"))
     assert fit.chamfer_inside_gt_e3 < carve.chamfer_inside_gt_e3
     assert fit.iou_between > carve.iou_between and fit.iou_above >= carve.iou_above

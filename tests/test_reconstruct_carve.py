@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import trimesh
 from scipy import ndimage
 
 from conftest import coloured, sphere_and_hat
@@ -166,14 +167,18 @@ def test_works_without_depth_on_the_original_views(scene):
     assert iou(fe.occupancy, s["field_body"].occupancy) > 0.98
 
 
-@pytest.mark.parametrize("edit", ["remove", "add", "recolour"])
-def test_inert_blocks_are_skipped_without_changing_the_result(scene, monkeypatch, edit):
+@pytest.mark.parametrize("hidden_adds", [False, True])
+@pytest.mark.parametrize("edit", ["remove", "add", "recolour", "hanging"])
+def test_inert_blocks_are_skipped_without_changing_the_result(scene, ball_on_slab, monkeypatch, edit, hidden_adds):
     """The coarse test drops blocks that no rule can change; the field it gives equals, bit for bit, the
     one of the voxel-by-voxel test on every block (and it does drop blocks)."""
     import preditor3d.reconstruct.carve as carve
 
     s = scene
-    if edit == "remove":
+    if edit == "hanging":
+        b = ball_on_slab
+        args = (b["views_e"], b["views_o"], b["field_o"], b["masks"])
+    elif edit == "remove":
         args = (s["views_body"], s["views_hat"], s["field_hat"], s["masks"])
     elif edit == "add":
         args = (s["views_hat"], s["views_body"], s["field_body"], s["masks"])
@@ -194,9 +199,9 @@ def test_inert_blocks_are_skipped_without_changing_the_result(scene, monkeypatch
         return wrapped
 
     monkeypatch.setattr(carve, "inert_test", counting)
-    fast = CarveReconstructor().reconstruct(*args)
+    fast = CarveReconstructor(hidden_adds=hidden_adds).reconstruct(*args)
     monkeypatch.setattr(carve, "inert_test", lambda *a, **k: lambda bidx, *_: np.ones(len(bidx), bool))
-    full = CarveReconstructor().reconstruct(*args)
+    full = CarveReconstructor(hidden_adds=hidden_adds).reconstruct(*args)
     assert sum(dropped) > 0
     np.testing.assert_array_equal(fast.sdf, full.sdf)
     np.testing.assert_array_equal(fast.color, full.color)
@@ -254,3 +259,57 @@ def test_paint_choices(scene):
     np.testing.assert_array_equal(bare.color, s["field_hat"].color)
     with pytest.raises(ValueError, match="paint must be"):
         CarveReconstructor(paint="rainbow")
+
+
+@pytest.fixture(scope="module")
+def ball_on_slab():
+    """A wide thin slab (the original) and a ball resting on its middle (the edit). The 15° views look down
+    on the slab, so in every view the ball's lower half lies inside the slab's silhouette, in front of its
+    top face; only the upper half shows on new silhouette."""
+    slab = coloured(trimesh.creation.box(extents=(1.0, 0.1, 1.0)), (200, 180, 60))
+    slab.apply_translation([0.0, -0.3, 0.0])
+    ball = coloured(trimesh.creation.icosphere(subdivisions=4, radius=0.15), (40, 60, 220))
+    ball.apply_translation([0.0, -0.25 + 0.15, 0.0])
+    original = asset_from_parts([Part("slab", slab)])
+    edited = asset_from_parts([Part("slab", slab), Part("ball", ball)], frame=original.frame)
+    rig = four_view_rig(edited.radius, 128)
+    spec = GridSpec.unit(64)
+    views_o, views_e = render(original, rig), render(edited, rig)
+    ball_px = np.isin(views_e.face_id, np.flatnonzero(edited.face_part == 1))
+    masks = ndimage.binary_dilation(ball_px, np.ones((1, 3, 3), bool), iterations=3)
+    ball_field = from_mesh(asset_from_parts([Part("ball", ball)], frame=original.frame), spec)
+    return dict(rig=rig, spec=spec, views_o=views_o, views_e=views_e, masks=masks, field_o=from_mesh(original, spec),
+                ball=ball_field.sdf < 0)
+
+
+def test_hidden_adds_build_the_part_that_hangs_in_front_of_the_original(ball_on_slab):
+    """The classic hull rule adds new matter only where it shows on new silhouette in some view, so the
+    ball's lower half (inside the slab's silhouette everywhere) stays missing; ``hidden_adds`` adds it,
+    joined to the upper half, and the ball comes out whole (the bottom third: 22 % of its voxels solid
+    with the classic rule, 99 % with ``hidden_adds``)."""
+    s = ball_on_slab
+    ball, spec = s["ball"], s["spec"]
+    ys = np.nonzero(ball)[1]  # y is up
+    lower = ball & (np.arange(spec.resolution)[None, :, None] < ys.min() + 0.35 * (ys.max() - ys.min()))
+    classic = CarveReconstructor().reconstruct(s["views_e"], s["views_o"], s["field_o"], s["masks"])
+    hidden = CarveReconstructor(hidden_adds=True).reconstruct(s["views_e"], s["views_o"], s["field_o"], s["masks"])
+    assert lower.sum() > 500
+    assert (classic.sdf[lower] < 0).mean() < 0.3
+    assert (hidden.sdf[lower] < 0).mean() > 0.9
+    assert iou(hidden.occupancy & ~s["field_o"].occupancy, ball) > iou(classic.occupancy & ~s["field_o"].occupancy, ball)
+    # nothing is added away from the ball: every new voxel lies within 2.5 voxels of it
+    new = hidden.occupancy & ~s["field_o"].occupancy
+    assert (ndimage.distance_transform_edt(~ball)[new] <= 2.5).all()
+
+
+def test_hidden_adds_add_nothing_for_a_recolour(scene):
+    """A recolour changes pixels but grows no silhouette: with ``hidden_adds`` nothing joins new matter,
+    so the geometry stays as the classic rule leaves it."""
+    s = scene
+    both = s["both"]
+    green_hat = Part("hat", coloured(both[1].mesh, (40, 200, 40)))
+    views_green = render(asset_from_parts([both[0], green_hat], frame=s["frame"]), s["rig"])
+    orig = s["field_hat"]
+    classic = CarveReconstructor().reconstruct(views_green, s["views_hat"], orig, s["masks"])
+    hidden = CarveReconstructor(hidden_adds=True).reconstruct(views_green, s["views_hat"], orig, s["masks"])
+    assert np.array_equal(hidden.occupancy, classic.occupancy)

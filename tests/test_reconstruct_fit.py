@@ -44,7 +44,10 @@ def scene():
     out = dict(rig=rig, spec=spec, views_o=views_o, views_e=views_e, masks=masks, field_o=field_o,
                truth=from_mesh(edited, spec), ball=from_mesh(ball_only, spec))
     out["carve"] = CarveReconstructor().reconstruct(views_e, views_o, field_o, masks)
-    out["fit"] = FitReconstructor().reconstruct(views_e, views_o, field_o, masks)
+    fit = FitReconstructor()
+    out["fit"] = fit.reconstruct(views_e, views_o, field_o, masks)
+    out["hull"] = fit.carve.reconstruct(views_e, views_o, field_o, masks)  # the hull fit starts from
+    out["fit_balls"] = FitReconstructor(prior="balls").reconstruct(views_e, views_o, field_o, masks)
     return out
 
 
@@ -52,26 +55,28 @@ def _iou(a, b) -> float:
     return float((a & b).sum() / max((a | b).sum(), 1))
 
 
-def test_the_added_ball_is_a_ball_not_the_hull(scene):
+@pytest.mark.parametrize("prior, extra", [("slices", 0.25), ("balls", 0.2)])
+def test_the_added_ball_is_a_ball_not_the_hull(scene, prior, extra):
     s = scene
     near = ndimage.binary_dilation(s["ball"].sdf < 0, iterations=4)
     truth = (s["truth"].sdf < 0) & near
-    carve, fit = (s["carve"].sdf < 0) & near, (s["fit"].sdf < 0) & near
+    carve, fit = (s["carve"].sdf < 0) & near, (s["fit" if prior == "slices" else "fit_balls"].sdf < 0) & near
     assert _iou(fit, truth) > _iou(carve, truth) and _iou(fit, truth) > 0.85
     # the hull's extra volume (its corners, seen from 45°, and the skirt every view sees hidden under the
-    # ball) is gone, at the price of a few voxels where the ball meets the pedestal
-    assert (fit & ~truth).sum() < 0.2 * (carve & ~truth).sum()
+    # ball) is gone, at the price of a few voxels where the ball meets the pedestal (a ball is exact for
+    # balls; discs leave a little more at the 15° views' tilted slices: 22 % of carving's extra at A = 64)
+    assert (fit & ~truth).sum() < extra * (carve & ~truth).sum()
     assert (truth & ~fit).sum() < 0.25 * truth.sum()
 
 
 def test_fit_stays_inside_the_hull_and_keeps_the_original(scene):
     """Up to the smoothing of the re-computed distance (a voxel at the surface may flip), nothing grows
-    outside carving's hull and no voxel of the original is removed."""
+    outside the hull it starts from and no voxel of the original is removed."""
     s = scene
     h = s["spec"].voxel_size
-    fit, carve, orig = s["fit"].sdf < 0, s["carve"].sdf < 0, s["field_o"].sdf < 0
+    fit, carve, orig = s["fit"].sdf < 0, s["hull"].sdf < 0, s["field_o"].sdf < 0
     grown, lost = fit & ~carve, orig & ~fit & carve
-    assert grown.sum() < 0.01 * carve.sum() and (np.abs(s["carve"].sdf[grown]) < h).all()
+    assert grown.sum() < 0.01 * carve.sum() and (np.abs(s["hull"].sdf[grown]) < h).all()
     assert lost.sum() < 0.01 * orig.sum() and (np.abs(s["field_o"].sdf[lost]) < h).all()
 
 

@@ -12,7 +12,9 @@ occupancy as the prior:
 3. an originally empty voxel becomes solid when every edited view covers it, rule 2 never empties it,
    some view sees it, in front of the original surface, at a changed pixel, and some view shows it
    on new silhouette (pixels the edited object covers and the original did not) — new content; a
-   recolour, which changes pixels but no silhouette, adds nothing.
+   recolour, which changes pixels but no silhouette, adds nothing. With ``hidden_adds`` (``fit``'s
+   hull) new voxels that two views see in front of the original at changed pixels are added too when
+   they join such new content face to face (a part hanging in front of the original in every view).
 
 The signed distance in the changed part comes from a Euclidean distance transform of the new occupancy
 (lightly smoothed); colours of the surface voxels in T come from the edited view that sees them most
@@ -54,6 +56,14 @@ class CarveReconstructor:
     caller that paints the surface itself)."""
     color: ColorConfig = field(default_factory=ColorConfig)
     """The ``views`` painting's settings."""
+    hidden_adds: bool = False
+    """Also add the new voxels that lie inside the original's silhouette in every view (in front of it,
+    at changed pixels) when they join, face to face, new matter that shows on new silhouette: the lower
+    half of a new head hanging in front of the body. Off, the visual hull's classic rule: new matter
+    must show on new silhouette somewhere."""
+    hidden_views: int = 2
+    """With ``hidden_adds``: how many views must see such a voxel in front of the original at a changed
+    pixel (one view alone cannot tell new matter from a recolour of what lies behind)."""
 
     def __post_init__(self) -> None:
         if self.paint not in ("views", "best-view", "none"):
@@ -72,7 +82,7 @@ class CarveReconstructor:
         changed_px = (np.abs(edited.rgb - original_views.rgb).max(axis=-1) > self.color_threshold) | (
             edited.silhouette != original_views.silhouette)
         grown_px = edited.silhouette & ~original_views.silhouette  # new silhouette
-        inert = inert_test(original, edited.silhouette, changed_px, grown_px, depth_o, tol)
+        inert = inert_test(original, edited.silhouette, changed_px, grown_px, depth_o, tol, self.hidden_adds)
         cand, proj = touch_region(edited, original_views, original, masks, depth_o, tol, block_test=inert)
         if len(cand) == 0:
             return original
@@ -90,7 +100,11 @@ class CarveReconstructor:
         grown = proj.lookup(grown_px, fill=False).any(axis=0)
         occ_o = original.sdf.ravel()[cand] < 0
         # (cover.all excludes rule 1 for new voxels.)
-        occ_e = np.where(occ_o, ~(empty_bg | empty_ray), cover.all(axis=0) & ~empty_ray & new_seen & grown)
+        fill = cover.all(axis=0) & ~empty_ray & new_seen & ~occ_o
+        if self.hidden_adds:  # new matter inside the original's silhouettes, joined to what grew
+            seen_twice = (in_front & changed).sum(axis=0) >= self.hidden_views
+            grown = _joined(spec, cand, fill & (grown | seen_twice), fill & grown)
+        occ_e = np.where(occ_o, ~(empty_bg | empty_ray), fill & grown)
 
         flip = cand[occ_e != occ_o]
         zone_box = self._zone_box(spec, original.trunc, flip) if len(flip) else None
@@ -205,6 +219,22 @@ class CarveReconstructor:
             patch[at(unseen)] = patch[at(src[nn])]
 
 
+def _joined(spec: GridSpec, cand: np.ndarray, pool: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """Bool per voxel of ``cand`` (flat indices): in ``pool`` and 6-connected within it to a ``seeds`` voxel."""
+    if not seeds.any() or (seeds == pool).all():
+        return seeds
+    idx = np.stack(np.unravel_index(cand[pool], spec.shape), axis=1)
+    idx -= idx.min(axis=0)
+    grid = np.zeros(tuple(idx.max(axis=0) + 1), bool)  # the pool's box
+    grid[tuple(idx.T)] = True
+    labels, _ = ndimage.label(grid)
+    lab = labels[tuple(idx.T)]
+    keep = np.isin(lab, np.unique(lab[seeds[pool]]))
+    out = np.zeros(len(cand), bool)
+    out[np.flatnonzero(pool)[keep]] = True
+    return out
+
+
 def touch_region(edited: Views, original_views: Views, original: Field, masks: np.ndarray, depth_o: np.ndarray,
                  tol: float, block_test=None) -> tuple[np.ndarray, Projection | None]:
     """The touch region T: flat indices of the voxels in some view's user mask that in every view fall in
@@ -243,7 +273,7 @@ def in_touch(spec: GridSpec, rig, flat: np.ndarray, masks: np.ndarray, silhouett
 
 
 def inert_test(original: Field, silhouette_e: np.ndarray, changed_px: np.ndarray, grown_px: np.ndarray,
-               depth_o: np.ndarray, tol: float):
+               depth_o: np.ndarray, tol: float, hidden_adds: bool = False):
     """A ``block_test`` for :func:`~preditor3d.voxels.hull_candidates` that keeps the blocks a carving rule
     or the recolouring may change and drops the inert ones.
 
@@ -252,7 +282,8 @@ def inert_test(original: Field, silhouette_e: np.ndarray, changed_px: np.ndarray
     footprint and its depth by the block's extent in each view: a solid block sees no background of the
     edited views (rule 1) and is never in front of the original surface at an unchanged pixel (rule 2);
     an empty block sees no new silhouette, or is never in front of the original surface at a changed
-    pixel (rule 3). Conservative: an inert voxel would pass the rules unchanged."""
+    pixel (rule 3; with ``hidden_adds`` only the latter, as new matter need not show on new silhouette).
+    Conservative: an inert voxel would pass the rules unchanged."""
     spec = original.spec
 
     def test(bidx: np.ndarray, blocks: Projection, b: int, rad_px: int) -> np.ndarray:
@@ -265,7 +296,9 @@ def inert_test(original: Field, silhouette_e: np.ndarray, changed_px: np.ndarray
         on = blocks.inside
         never_front = ~on | (z_min >= d_max - tol)
         solid_inert = (~on | (cover_all & (changed_all | never_front))).all(axis=0)
-        empty_inert = ~(on & grown_any).any(axis=0) | (~on | ~changed_any | never_front).all(axis=0)
+        empty_inert = (~on | ~changed_any | never_front).all(axis=0)
+        if not hidden_adds:
+            empty_inert |= ~(on & grown_any).any(axis=0)
         return band | ~np.where(solid, solid_inert, empty_inert)
 
     return test

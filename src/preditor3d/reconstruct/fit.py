@@ -2,25 +2,28 @@
 
 Silhouette carving (:mod:`.carve`) returns the visual hull of the edited views: the largest shape whose
 silhouettes match. Four near-horizontal views make a sphere a rounded box (its horizontal slices are
-squares), a vertical cylinder a square prism. ``fit`` keeps carving's hull H as the outer bound and
-then takes the *smoothest* shape inside it whose silhouettes are still those of the edited views:
+squares), a vertical cylinder a square prism. ``fit`` starts from a hull H that also holds the new
+matter hanging in front of the original in every view (carving with ``hidden_adds``: the lower half of
+a new head in front of the body), and then takes the *smoothest* shape inside H whose silhouettes are
+still those of the edited views:
 
-1. **Largest balls.** Every new voxel x of H (solid in H, empty in the original) gets the radius ρ(x)
-   of the largest ball inside the new part of H that holds x (its *opening function*: one Euclidean
-   distance transform per radius level). The union of the balls of radius ≥ r is the morphological
-   opening by a ball of radius r: a sphere's hull opened by the sphere's radius is the sphere, a vertical
-   cylinder's square prism opened by its radius is the cylinder. Balls stay out of the original's
-   volume, so a thick body cannot lend its big balls to the hull's phantom next to it (the skirt that
-   every view sees hidden behind an added ball).
+1. **Largest discs.** Every new voxel x of H (solid in H, empty in the original) gets the radius of the
+   largest disc, in its horizontal slice, inside the new part of H that holds x (the slice's *opening
+   function*: one Euclidean distance transform per radius level), divided by the radius of the largest
+   disc of its piece of that slice: ρ(x) = 1 on each slice's inscribed disc, less towards its corners.
+   An upright sphere, cylinder, cone or torus is a stack of discs, and so is what is left of it. The
+   discs stay out of the original's volume, so a thick body cannot lend them to the hull's phantom next
+   to it (the skirt that every view sees hidden behind an added ball). With ``prior="balls"``, ρ is the
+   radius (voxels) of the largest 3D ball instead: exact on spheres, rounder on cones and cylinder ends.
 2. **Silhouette radius.** Each pixel p that shows new content in an edited view (new silhouette, or a
-   changed colour) needs one new voxel on its ray in front of the original surface: the largest radius
-   it allows is r(p) = max ρ over those voxels. A voxel's threshold τ(x) is the smallest r(p) over the
+   changed colour) needs one new voxel on its ray in front of the original surface: the largest ρ it
+   allows is r(p) = max ρ over those voxels. A voxel's threshold τ(x) is the smallest r(p) over the
    views in which it can be what the pixel shows.
 3. **Keep** the new voxels with ρ(x) ≥ τ(x) (the voxel achieving r(p) always passes, so every
-   new-content pixel keeps a voxel): where the silhouettes allow a ball of radius R the shape is that
-   ball, and the radius drops only where a view's silhouette needs a corner or an edge. A new voxel
-   that no view can show (hidden behind the original in every view that would see it) has no evidence
-   and goes too. Voxels the original holds are never removed; nothing grows outside H.
+   new-content pixel keeps a voxel): each slice is its inscribed disc, grown only where a view's
+   silhouette needs a corner or an edge. A new voxel that no view can show (hidden behind the original in
+   every view that would see it) has no evidence and goes too. Voxels the original holds are never
+   removed; nothing grows outside H.
 4. The signed distance is re-computed from the new occupancy near the changed voxels (distance
    transforms, Gaussian-smoothed); colour comes from :func:`.color.paint_surface` (visibility against
    the reconstructed field, view-angle weights, no spill).
@@ -29,10 +32,11 @@ Why this and not an SDF optimised against silhouette losses with a curvature pri
 silhouettes only, and the usual minimal-surface prior under silhouette constraints degenerates (the
 least-area shape inside a sphere's hull that keeps its silhouettes is a thin diagonal sheet; Kolev and
 Cremers need a volume term against it), while a Willmore-type prior that does prefer the sphere is a
-stiff fourth-order flow. The largest-ball prior is what "as round as the silhouettes allow" means on a
-grid: exact for spheres, closer than the hull for upright cylinders, cones and tori, direct (a few
-distance transforms, no iterations to converge, numpy/scipy only; about 1 s at A = 128). It cannot create concavities no silhouette shows, nor
-anything hidden inside the original's silhouette in every view (carving's hull holds neither).
+stiff fourth-order flow. The largest-disc prior is what "as round as the silhouettes allow" means for
+views around a vertical axis: per slice, the four views bound a near-rectangle and the disc is the
+roundest shape that fills it; direct (a few distance transforms, no iterations to converge,
+numpy/scipy only; about 1 s at A = 128). It cannot create concavities no silhouette shows (a torus's
+hole seen by no view stays filled), and it rounds boxes that the hull had right.
 """
 
 from __future__ import annotations
@@ -59,7 +63,7 @@ Box = tuple[slice, slice, slice]
 
 def _hull() -> CarveReconstructor:
     """Carving without its colour step (``fit`` paints the surface it keeps)."""
-    return CarveReconstructor(paint="none")
+    return CarveReconstructor(paint="none", hidden_adds=True)
 
 
 @dataclass
@@ -70,9 +74,9 @@ class FitReconstructor:
     """Largest ball radius (voxels) considered; bigger balls change nothing at the sizes of an edit."""
     smooth: float = 0.75
     """Gaussian sigma (voxels) on the distance transform of the new occupancy."""
-    prior: Literal["balls", "slices"] = "balls"
-    """``balls``: largest 3D balls; ``slices``: largest discs in each horizontal slice (measured: about as
-    good on upright cylinders and cones, far worse on spheres)."""
+    prior: Literal["slices", "balls"] = "slices"
+    """``slices``: discs in each horizontal slice, each slice's largest disc counting fully; ``balls``:
+    largest 3D balls (exact on spheres, rounds cones and cylinder ends; issue 10's note has both)."""
     ball_tol: float = 0.0
     """Voxels within this much (voxels) beyond a ball's radius still count as in it (digital staircase)."""
     slack: float = 1.0
@@ -143,11 +147,29 @@ class FitReconstructor:
         fixed_depth = depth_o
         # Balls inside the removable part only: a thick original body must not lend its big balls to the
         # hull's phantom next to it (the skirt that every view sees hidden behind the new part).
-        rho = opening_radius(occ_w & rem_w if self.own_balls else occ_w, r_cap, slices=self.prior == "slices",
-                             tol=self.ball_tol)
-        occ_w &= self._keep(rho, occ_w, rem_w, wbox, edited, original_views, fixed_depth, spec, h)
+        solid = occ_w & rem_w if self.own_balls else occ_w
+        occ_w &= self._keep(self._radius(solid, r_cap), occ_w, rem_w, wbox, edited, original_views, fixed_depth,
+                            spec, h)
         out = hull.sdf_in(box) < 0
         out[in_box] = occ_w[in_w]
+        return out
+
+    def _radius(self, solid: np.ndarray, r_cap: float) -> np.ndarray:
+        """ρ per voxel of ``solid`` for the prior. ``slices``: the disc radius as a share of the largest
+        disc in the voxel's own piece of its horizontal slice, so that a dome's small top slices count as
+        fully as its wide middle ones (in voxels, a ray through a dome's top is explained by a wider slice
+        behind it and the cap goes: measured 0.85 of carving's Chamfer against 0.67)."""
+        rho = opening_radius(solid, r_cap, slices=self.prior == "slices", tol=self.ball_tol)
+        if self.prior != "slices":
+            return rho
+        flat = np.zeros((3, 3, 3), bool)
+        flat[:, 1, :] = ndimage.generate_binary_structure(2, 1)  # connected within a y-slice only
+        labels, n = ndimage.label(solid, structure=flat)
+        if n == 0:
+            return rho
+        top = np.asarray(ndimage.maximum(rho, labels, index=np.arange(1, n + 1)), np.float32)
+        out = np.zeros_like(rho)
+        out[solid] = rho[solid] / np.maximum(top[labels[solid] - 1], 1e-6)
         return out
 
     def _keep(self, rho: np.ndarray, occ_w: np.ndarray, removable: np.ndarray, wbox: Box, edited: Views,
