@@ -113,6 +113,9 @@ def test_recolour_keeps_the_geometry_and_changes_the_colour(scene):
     fe = CarveReconstructor().reconstruct(views_green, s["views_hat"], orig, s["masks"])
     flips = fe.occupancy != orig.occupancy
     assert flips.sum() <= 20  # at most a few silhouette-edge voxels
+    # no silhouette grows, so with ``hidden_adds`` nothing joins new matter: the same geometry
+    hidden = CarveReconstructor(hidden_adds=True).reconstruct(views_green, s["views_hat"], orig, s["masks"])
+    assert np.array_equal(hidden.occupancy, fe.occupancy)
     assert (np.abs(orig.sdf[flips]) < 2 * s["spec"].voxel_size).all()
     green = linear_to_srgb(np.array([40, 200, 40]) / 255.0)
     h = s["spec"].voxel_size
@@ -300,16 +303,3 @@ def test_hidden_adds_build_the_part_that_hangs_in_front_of_the_original(ball_on_
     # nothing is added away from the ball: every new voxel lies within 2.5 voxels of it
     new = hidden.occupancy & ~s["field_o"].occupancy
     assert (ndimage.distance_transform_edt(~ball)[new] <= 2.5).all()
-
-
-def test_hidden_adds_add_nothing_for_a_recolour(scene):
-    """A recolour changes pixels but grows no silhouette: with ``hidden_adds`` nothing joins new matter,
-    so the geometry stays as the classic rule leaves it."""
-    s = scene
-    both = s["both"]
-    green_hat = Part("hat", coloured(both[1].mesh, (40, 200, 40)))
-    views_green = render(asset_from_parts([both[0], green_hat], frame=s["frame"]), s["rig"])
-    orig = s["field_hat"]
-    classic = CarveReconstructor().reconstruct(views_green, s["views_hat"], orig, s["masks"])
-    hidden = CarveReconstructor(hidden_adds=True).reconstruct(views_green, s["views_hat"], orig, s["masks"])
-    assert np.array_equal(hidden.occupancy, classic.occupancy)
