@@ -172,7 +172,7 @@ def _by_level(vertices: np.ndarray, faces: np.ndarray, level: np.ndarray, max_er
               area: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Faces of each level decimated on their own at that level's tolerance (towards ``density``), the
     last level kept as decoded; the borders between levels kept and welded."""
-    parts, border = [], []
+    parts = []
     for lv in np.unique(level):
         sel = level == lv
         used = np.unique(faces[sel])

@@ -94,7 +94,8 @@ class CarveReconstructor:
         in_front = proj.inside & (proj.depth < d_o - tol)
         empty_bg = (proj.inside & ~cover).any(axis=0)  # rule 1
         empty_ray = (in_front & ~changed).any(axis=0)  # rule 2
-        new_seen = (in_front & changed).any(axis=0)  # rule 3's evidence
+        seen_new = (in_front & changed).sum(axis=0)  # views that see it in front at a changed pixel
+        new_seen = seen_new > 0  # rule 3's evidence
         # ...and new content must show as new silhouette in some view: a changed colour inside the
         # original silhouette everywhere is a recolour, not matter in front (else concavities would fill).
         grown = proj.lookup(grown_px, fill=False).any(axis=0)
@@ -102,8 +103,7 @@ class CarveReconstructor:
         # (cover.all excludes rule 1 for new voxels.)
         fill = cover.all(axis=0) & ~empty_ray & new_seen & ~occ_o
         if self.hidden_adds:  # new matter inside the original's silhouettes, joined to what grew
-            seen_twice = (in_front & changed).sum(axis=0) >= self.hidden_views
-            grown = _joined(spec, cand, fill & (grown | seen_twice), fill & grown)
+            grown = _joined(spec, cand, fill & (grown | (seen_new >= self.hidden_views)), fill & grown)
         occ_e = np.where(occ_o, ~(empty_bg | empty_ray), fill & grown)
 
         flip = cand[occ_e != occ_o]
