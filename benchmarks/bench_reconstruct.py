@@ -86,9 +86,9 @@ def spill(resolution: int = 128, gap: float = 0.025) -> list[tuple[str, int, int
     class PaintedCarve(CarveReconstructor):
         """carve with the proposed change: its colour step is paint_surface."""
 
-        def reconstruct(self, edited, original_views, original, user_masks):
+        def reconstruct(self, edited, original_views, original, user_masks, removed=None):
             self._views_o = original_views
-            return super().reconstruct(edited, original_views, original, user_masks)
+            return super().reconstruct(edited, original_views, original, user_masks, removed)
 
         def _recolor(self, field, original, edited, cand, tol, zone):
             paint_surface(field, original, edited, cand, changed=zone, original_views=self._views_o)
@@ -117,7 +117,7 @@ def floor_scores(cases, resolution: int, regions: str, merge: str) -> list:
         def __init__(self, truth):
             self.truth = truth
 
-        def reconstruct(self, edited, original_views, original, user_masks):
+        def reconstruct(self, edited, original_views, original, user_masks, removed=None):
             return cached_field(self.truth, original.spec)
 
     out = []

@@ -130,7 +130,7 @@ def test_reconstruction_bench_scores_a_ready_made_gtr_on_every_case(tmp_path):
     gtr = GTRReconstructor(generator=tiny[0], field=tiny[1], config=GTRReconstructConfig(level=level))
     calls = []
     real = gtr.reconstruct
-    gtr.reconstruct = lambda *a: calls.append(1) or real(*a)
+    gtr.reconstruct = lambda *a, **k: calls.append(1) or real(*a, **k)
     recon, rows = run_reconstruction_bench([case], ["carve", "gtr"], resolution=32, lifting=False,
                                            figure_cases=0, reconstructors={"gtr": gtr})
     assert [r.reconstruct for r in recon] == ["carve", "gtr"] and rows == []

@@ -55,6 +55,27 @@ def test_result_holds_every_stage(hat_removal):
     assert r.regions.original.shape == masks.shape
 
 
+def test_the_reconstruction_is_told_what_goes_away(hat_removal):
+    """The pipeline lifts M_i before reconstructing and hands it over (``removed``); the M_i it merges
+    with holds it (plus the reconstruction's own evidence)."""
+    from preditor3d.reconstruct import CarveReconstructor
+
+    asset, views, edited, masks, _, results = hat_removal
+    told = []
+
+    class Spy(CarveReconstructor):
+        def reconstruct(self, *args, removed=None):
+            told.append(removed)
+            return super().reconstruct(*args, removed=removed)
+
+    config = EditConfig(resolution=64, size=128, progress=False)
+    r = run_edit(asset, masks, ProvidedEditor(edited), reconstructor=Spy(), config=config, original_views=views)
+    (removed,) = told
+    assert removed.spec == r.field_i.spec and removed.count > 0
+    assert not (removed.data & ~r.m_i.data).any()
+    np.testing.assert_array_equal(r.m_i.data, results["average"].m_i.data)
+
+
 def test_removal_keeps_the_rest_exactly(hat_removal):
     """Outside the decoded region the output is the input's own triangles, unchanged."""
     asset, views, edited, masks, gt, results = hat_removal

@@ -13,8 +13,9 @@ from scipy import ndimage
 from preditor3d.asset import Part, asset_from_parts
 from preditor3d.cameras import four_view_rig
 from preditor3d.fields import from_mesh
+from preditor3d.lift import lift_region
 from preditor3d.reconstruct import CarveReconstructor
-from preditor3d.reconstruct.fit import FitReconstructor, opening_radius
+from preditor3d.reconstruct.fit import FitReconstructor, opening_radius, slice_ellipses
 from preditor3d.render import render
 from preditor3d.types import GridSpec, PatchedField, UserMasks
 from preditor3d.voxels import hull_candidates, project
@@ -147,7 +148,79 @@ def test_opening_radius_of_a_ball_and_of_the_hull_of_a_ball():
     assert _iou(opened, ball) > _iou(hull, ball) + 0.05 and _iou(opened, ball) > 0.8
 
 
+def test_slice_ellipses_of_a_rectangle_and_of_a_disc():
+    """Each piece of a horizontal slice is measured against its moments' ellipse: a 30 × 12 rectangle's
+    inscribed ellipse counts fully and its corners less (a hull slice is such a rectangle around the
+    true disc); a disc's inner 0.8 of its radius counts fully and its rim 0.87 (√3/2); pieces of one
+    slice and of other slices are measured apart."""
+    g = np.indices((60, 3, 60)).astype(float)
+    rect = (np.abs(g[0] - 20) <= 14.5) & (np.abs(g[2] - 12) <= 5.5) & (g[1] == 0)
+    disc = ((g[0] - 45) ** 2 + (g[2] - 45) ** 2 < 8 ** 2) & (g[1] == 0)
+    disc_above = ((g[0] - 20) ** 2 + (g[2] - 12) ** 2 < 4 ** 2) & (g[1] == 2)
+    rho = slice_ellipses(rect | disc | disc_above)
+    inside = ((g[0] - 20) / 15) ** 2 + ((g[2] - 12) / 6) ** 2 <= 0.8
+    assert (rho[rect & inside] == 1).all() and rho[rect & ~inside].min() < 0.8
+    core = ((g[0] - 45) ** 2 + (g[2] - 45) ** 2 < 6.4 ** 2) & (g[1] == 0)
+    assert (rho[core] == 1).all() and rho[disc].min() > 0.85 and rho[disc_above].min() > 0.85
+    assert (rho[~(rect | disc | disc_above)] == 0).all()
+
+
 def test_shape_errors(scene):
     s = scene
     with pytest.raises(ValueError, match="user masks must be"):
         FitReconstructor().reconstruct(s["views_e"], s["views_o"], s["field_o"], np.asarray(s["masks"])[:3])
+
+
+@pytest.fixture(scope="module")
+def replaced_head():
+    """A body with a wide box head (the original) whose head is replaced by an upright cone as wide and as
+    tall as the box (the edit): from the 4 views each slice of the cone's hull is a square, so the box's
+    corners stay unless the reconstruction is told the head goes. 4 views of 128 px, A = 64."""
+    body = trimesh.creation.box(extents=(0.4, 0.5, 0.3))
+    body.apply_translation([0.0, -0.25, 0.0])
+    head = trimesh.creation.box(extents=(0.4, 0.3, 0.4))
+    head.apply_translation([0.0, 0.15, 0.0])
+    cone = trimesh.creation.cone(radius=0.2, height=0.3, sections=48)
+    cone.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0]))
+    body = Part("body", coloured(body, (200, 180, 60)))
+    original = asset_from_parts([body, Part("head", coloured(head, (60, 200, 90)))])
+    frame = original.frame
+    edited = asset_from_parts([body, Part("cone", coloured(cone, (220, 40, 40)))], frame=frame)
+    rig = four_view_rig(original.radius, 128)
+    views_o, views_e = render(original, rig), render(edited, rig)
+    head_px = np.isin(views_o.face_id, np.flatnonzero(original.face_part == 1))
+    cone_px = np.isin(views_e.face_id, np.flatnonzero(edited.face_part == 1))
+    masks = UserMasks.of(ndimage.binary_dilation(head_px | cone_px, np.ones((1, 3, 3), bool), iterations=3), views_o)
+    spec = GridSpec.unit(64)
+    field_o = from_mesh(original, spec)
+    removed = lift_region(field_o, head_px, rig, depth=views_o.depth)
+    head_only = asset_from_parts([original.parts[1]], frame=frame)
+    return dict(spec=spec, views_o=views_o, views_e=views_e, masks=masks, field_o=field_o, removed=removed,
+                truth=from_mesh(edited, spec), head=from_mesh(head_only, spec))
+
+
+def test_a_removed_part_gives_its_place_to_the_new_one(replaced_head):
+    """Told what goes away, fit drops the old head's corners that the cone's silhouettes do not need; not
+    told, it keeps every voxel of the original the hull keeps (the robot's square cone in issue 10)."""
+    s = replaced_head
+    args = (s["views_e"], s["views_o"], s["field_o"], s["masks"])
+    told = FitReconstructor().reconstruct(*args, removed=s["removed"]).sdf < 0
+    blind = FitReconstructor().reconstruct(*args).sdf < 0
+    kept_off = FitReconstructor(reshape_removed=False).reconstruct(*args, removed=s["removed"]).sdf < 0
+    truth, head = s["truth"].sdf < 0, s["head"].sdf < 0
+    corners = head & ~truth  # the box's volume outside the cone
+    assert corners.sum() > 1000 and s["removed"].data[corners].mean() > 0.9
+    np.testing.assert_array_equal(kept_off, blind)
+    assert (told & corners).sum() < 0.4 * (blind & corners).sum()  # measured 0.26
+    assert _iou(told & (head | truth), truth & head) > _iou(blind & (head | truth), truth & head)
+    body = (s["field_o"].sdf < 0) & ~head
+    assert (body & ~told).sum() <= 0.01 * body.sum()  # the body stays
+
+
+def test_removed_must_be_on_the_grid(replaced_head):
+    from preditor3d.types import Mask3D
+
+    s = replaced_head
+    other = Mask3D(GridSpec.unit(32), np.zeros((32,) * 3, bool))
+    with pytest.raises(ValueError, match="removed must be on the original field's grid"):
+        FitReconstructor().reconstruct(s["views_e"], s["views_o"], s["field_o"], s["masks"], removed=other)

@@ -19,7 +19,7 @@ from .cameras import four_view_rig
 from .edit2d import Editor
 from .extract import assemble
 from .fields.cache import cached_field
-from .lift import lift
+from .lift import lift, lift_region
 from .lift.colour import lift_colour
 from .config import DEFAULT_RESOLUTION, EditConfig  # noqa: F401 - re-exported
 from .merge import merge
@@ -100,15 +100,16 @@ def run_edit(asset: Asset, user_masks: np.ndarray, editor: Editor, detector: Reg
         with clock("field"):
             spec = GridSpec.unit(config.resolution)
             field_i = cached_field(asset, spec, use_cache=config.cache)
-        # 5. The edited object's field, Field_e
+        # 5. The edited object's field, Field_e, told what goes away (M_i lifted on Field_i)
         with clock("reconstruct"):
-            field_e = reconstructor.reconstruct(views_e, views_i, field_i, masks)
+            went = lift_region(field_i, regions.original, views_i.rig, depth=views_i.depth)
+            field_e = reconstructor.reconstruct(views_e, views_i, field_i, masks, removed=went)
         # 6. Lift the 2D regions to 3D masks M_i (on Field_i) and M_e (on Field_e)
         with clock("lift"):
             if config.lift == "colour":  # the paper's: regions painted, reconstructed, read back by colour
                 m_i, m_e = lift_colour(field_i, field_e, regions, views_i, views_e, reconstructor, masks)
             else:
-                m_i, m_e = lift(field_i, field_e, regions, views_i.rig, depth=views_i.depth)
+                m_i, m_e = lift(field_i, field_e, regions, views_i.rig, depth=views_i.depth, m_i=went)
             if region is not None:
                 m_i, m_e = region.clip_masks(m_i, m_e)
         # 7. Merge (Alg. 1): of the decoded fields, or of GTR's feature grids (V_i from the original views)

@@ -317,6 +317,12 @@ ABOVE_VIEWS: tuple[tuple[float, float], ...] = ((45, 60), (225, 60), (0, 85))
 #: The views of the bench's figure (45°, 135°, from above).
 FIGURE_VIEWS: tuple[tuple[float, float], ...] = ((45, 15), (135, 15), (45, 70))
 #: Reconstruction backends ``bench`` compares by default (``gtr`` joins them when its weights are given).
+#: How :func:`score_reconstruction` decodes the output: cut and stitched along one line (the edit's
+#: default), not simplified (up to half a voxel of noise in a comparison of reconstructions), vertex
+#: colours. Not :data:`~preditor3d.extract.config.RAW`: beside the raw patch a coarse input loses whole
+#: faces that reach into the region (the character's flat top opens a pit of the mask's size, whatever
+#: the reconstruction: the truth's own field scored 1.21 there with it, 0.29 with the cut).
+RECON_EXTRACT = ExtractConfig(patch_colors="vertex", simplify=False)
 RECONSTRUCTIONS = ("carve", "fit")
 #: Every reconstruction backend ``bench`` can compare.
 RECONSTRUCTION_CHOICES = ("carve", "fit", "gtr")
@@ -395,8 +401,8 @@ def score_reconstruction(case, reconstruct: str = "carve", resolution: int = 128
     """Run the pipeline on a case with reconstruction backend ``reconstruct``; score its edited region.
     ``reconstructor``: the backend's object, built by the caller (a learned one, its weights loaded once
     for a whole bench); by default one is made from the name (model-free backends only need the name).
-    The output is extracted with the raw patch (:data:`~preditor3d.extract.config.RAW`): the scores are of
-    the reconstruction, not of the patch's simplification.
+    The output is extracted with :data:`RECON_EXTRACT` (the seamless cut, unsimplified): the scores are of
+    the reconstruction, not of the patch's simplification nor of the raw patch's gaps.
     ``lifting`` also lifts the regions by colour coding (:func:`preditor3d.lift.colour.lift_colour`, with
     the same reconstructor). Returns the score and, with ``figure``, renders (rgb, alpha) of the output
     from :data:`FIGURE_VIEWS`."""
@@ -412,7 +418,7 @@ def score_reconstruction(case, reconstruct: str = "carve", resolution: int = 128
     if reconstructor is None:
         reconstructor = FitReconstructor() if reconstruct == "fit" and "fit" not in RECONSTRUCTORS.names \
             else RECONSTRUCTORS.create(reconstruct)
-    config = EditConfig(resolution=resolution, merge=MergeConfig(merge), progress=False, extract=RAW)
+    config = EditConfig(resolution=resolution, merge=MergeConfig(merge), progress=False, extract=RECON_EXTRACT)
     masks = case.user_masks()
     result = run_edit(original, masks, ProvidedEditor(views_e), detector, reconstructor, config=config,
                       source=case.info.source_prompt, target=case.info.target_prompt, original_views=views_i)

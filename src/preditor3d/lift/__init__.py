@@ -29,11 +29,13 @@ GROW_PX = 1
 
 
 def lift(field_i: Field, field_e: Field, regions: Regions2D, rig: Rig, depth: np.ndarray | None = None,
-         tol_voxels: float = VISIBILITY_TOL_VOXELS) -> tuple[Mask3D, Mask3D]:
+         tol_voxels: float = VISIBILITY_TOL_VOXELS, m_i: Mask3D | None = None) -> tuple[Mask3D, Mask3D]:
     """M_i (what went away, on ``field_i``) and M_e (what came, on ``field_e``) from the 2D ``regions``.
     ``depth`` (N,H,W) is the original's depth per view (the renderer's, exact); the edited field's depth
-    is computed from it unless the reconstruction changed nothing (``field_e is field_i``)."""
-    m_i = lift_region(field_i, regions.original, rig, depth=depth, tol_voxels=tol_voxels)
+    is computed from it unless the reconstruction changed nothing (``field_e is field_i``). ``m_i``: the
+    original's region already lifted (:func:`lift_region`, as the pipeline does before reconstructing)."""
+    if m_i is None:
+        m_i = lift_region(field_i, regions.original, rig, depth=depth, tol_voxels=tol_voxels)
     m_e = lift_region(field_e, regions.edited, rig, depth=depth if field_e is field_i else None,
                       tol_voxels=tol_voxels)
     return lift_geometry_change(field_i, field_e, regions.original, regions.edited, rig, m_i, m_e)

@@ -12,14 +12,16 @@ from typing import Protocol
 import numpy as np
 
 from ..registry import Registry
-from ..types import Field, Views
+from ..types import Field, Mask3D, Views
 from .carve import CarveReconstructor
 from .fit import FitReconstructor
 
 
 class Reconstructor(Protocol):
-    def reconstruct(self, edited: Views, original_views: Views, original: Field, user_masks: np.ndarray) -> Field:
-        """The edited object's field on ``original.spec``."""
+    def reconstruct(self, edited: Views, original_views: Views, original: Field, user_masks: np.ndarray,
+                    removed: Mask3D | None = None) -> Field:
+        """The edited object's field on ``original.spec``. ``removed``, where the caller knows it: the
+        original's part that goes away (M_i, lifted before the reconstruction); a backend may ignore it."""
         ...
 
 

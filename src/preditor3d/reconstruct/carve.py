@@ -31,7 +31,7 @@ import numpy as np
 from scipy import ndimage
 
 from .._parallel import threads
-from ..types import Field, GridSpec, PatchedField, UserMasks, Views, owned
+from ..types import Field, GridSpec, Mask3D, PatchedField, UserMasks, Views, owned
 from ..voxels import (Projection, block_sides, depth_voxel, field_depth, footprint_max, footprint_min,
                       hull_candidates, hull_test, mark_edited, project, project_voxels, visibility)
 from .color import ColorConfig, paint_surface
@@ -69,7 +69,10 @@ class CarveReconstructor:
         if self.paint not in ("views", "best-view", "none"):
             raise ValueError(f"paint must be views, best-view or none, got {self.paint!r}")
 
-    def reconstruct(self, edited: Views, original_views: Views, original: Field, user_masks: np.ndarray) -> Field:
+    def reconstruct(self, edited: Views, original_views: Views, original: Field, user_masks: np.ndarray,
+                    removed: Mask3D | None = None) -> Field:
+        """``removed`` (the part that goes away) is not used: carving keeps an original voxel unless a view
+        shows background at it or sees past it."""
         rig = original_views.rig
         # The run checked both where it started (a no-op then); direct callers get the same messages.
         original_views.check_matches(edited)

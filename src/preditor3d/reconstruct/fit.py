@@ -15,6 +15,8 @@ still those of the edited views:
    discs stay out of the original's volume, so a thick body cannot lend them to the hull's phantom next
    to it (the skirt that every view sees hidden behind an added ball). With ``prior="balls"``, ρ is the
    radius (voxels) of the largest 3D ball instead: exact on spheres, rounder on cones and cylinder ends.
+   With ``prior="ellipses"``, each piece of a slice is its moments' ellipse (:func:`slice_ellipses`):
+   closer on cones, cylinders and elongated parts, further on spheres (issue 10's note).
 2. **Silhouette radius.** Each pixel p that shows new content in an edited view (new silhouette, or a
    changed colour) needs one new voxel on its ray in front of the original surface: the largest ρ it
    allows is r(p) = max ρ over those voxels. A voxel's threshold τ(x) is the smallest r(p) over the
@@ -22,8 +24,10 @@ still those of the edited views:
 3. **Keep** the new voxels with ρ(x) ≥ τ(x) (the voxel achieving r(p) always passes, so every
    new-content pixel keeps a voxel): each slice is its inscribed disc, grown only where a view's
    silhouette needs a corner or an edge. A new voxel that no view can show (hidden behind the original in
-   every view that would see it) has no evidence and goes too. Voxels the original holds are never
-   removed; nothing grows outside H.
+   every view that would see it) has no evidence and goes too. Voxels the original holds are kept,
+   except those of the part that goes away (``removed``: M_i, which the pipeline lifts before
+   reconstructing): they are shaped like new ones and judged against the depth of what stays, so a
+   cone that replaces a wider box head is a cone, not the box's corners. Nothing grows outside H.
 4. The signed distance is re-computed from the new occupancy near the changed voxels (distance
    transforms, Gaussian-smoothed); colour comes from :func:`.color.paint_surface` (visibility against
    the reconstructed field, view-angle weights, no spill).
@@ -48,7 +52,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..fields.grid import bounding_box
-from ..types import Field, GridSpec, PatchedField, Views, owned
+from ..types import Field, GridSpec, Mask3D, PatchedField, Views, owned
 from ..voxels import (
     edited_box,
     field_depth,
@@ -74,9 +78,10 @@ class FitReconstructor:
     """Largest ball radius (voxels) considered; bigger balls change nothing at the sizes of an edit."""
     smooth: float = 0.75
     """Gaussian sigma (voxels) on the distance transform of the new occupancy."""
-    prior: Literal["slices", "balls"] = "slices"
+    prior: Literal["slices", "balls", "ellipses"] = "slices"
     """``slices``: discs in each horizontal slice, each slice's largest disc counting fully; ``balls``:
-    largest 3D balls (exact on spheres, rounds cones and cylinder ends; issue 10's note has both)."""
+    largest 3D balls (exact on spheres, rounds cones and cylinder ends); ``ellipses``: each slice piece's
+    moments ellipse (issue 10's note has all three)."""
     ball_tol: float = 0.0
     """Voxels within this much (voxels) beyond a ball's radius still count as in it (digital staircase)."""
     slack: float = 1.0
@@ -87,12 +92,19 @@ class FitReconstructor:
     """Fit balls inside the new part alone (True) or inside the whole hull, original included (False)."""
     tol_voxels: float = 2.0
     """Depth tolerance (voxels) for "in front of the original surface"."""
+    reshape_removed: bool = True
+    """Shape the hull's voxels of the part that goes away (``removed``) like new ones (True), or keep
+    every voxel of the original that the hull keeps (False; as before ``removed`` was passed)."""
     carve: CarveReconstructor = field(default_factory=_hull)
     """The hull it starts from (its colour is not used: the surface is painted afterwards)."""
     color: ColorConfig = field(default_factory=ColorConfig)
     """How the new surface is coloured."""
 
-    def reconstruct(self, edited: Views, original_views: Views, original: Field, user_masks: np.ndarray) -> Field:
+    def reconstruct(self, edited: Views, original_views: Views, original: Field, user_masks: np.ndarray,
+                    removed: Mask3D | None = None) -> Field:
+        """``removed``: the part that goes away (M_i lifted on the original before the reconstruction);
+        its voxels in the hull are shaped like new ones, so a new part takes the old one's place only as
+        far as its silhouettes need (a cone replacing a wider box head is a cone, not the box's corners)."""
         hull = self.carve.reconstruct(edited, original_views, original, user_masks)
         if hull is original:
             return original
@@ -108,9 +120,17 @@ class FitReconstructor:
         occ_h = hull.sdf_in(box) < 0
         occ_o = original.sdf_in(box) < 0
         new = occ_h & ~occ_o
+        depth_kept = depth_o
+        if removed is not None and self.reshape_removed:
+            if removed.spec != spec:
+                raise ValueError("removed must be on the original field's grid (GridSpec)")
+            going = occ_h & occ_o & removed.data[box]
+            if going.any() and new.any():  # the old part's voxels are free; what stays is seen past them
+                new = new | going
+                depth_kept = field_depth(_without(original, removed.data), rig)
         occ = occ_h.copy()
         if new.any():
-            occ = self._largest_balls(hull, original, edited, original_views, depth_o, box, new)
+            occ = self._largest_balls(hull, original, edited, original_views, depth_kept, box, new)
         flip = occ != occ_o
         # Field_e = Field_i plus a box holding T, the re-distanced zone and one voxel for gradients.
         out_box = _union_box(spec, [box] + ([_box_of(cand, spec)] if len(cand) else []), pad=1)
@@ -126,10 +146,10 @@ class FitReconstructor:
 
     # ------------------------------------------------------------------------------ step 1–3
     def _largest_balls(self, hull: Field, original: Field, edited: Views, original_views: Views,
-                       depth_o: np.ndarray, box: Box, new: np.ndarray) -> np.ndarray:
-        """The hull's occupancy over ``box`` with the removable voxels that no silhouette needs removed."""
+                       depth_kept: np.ndarray, box: Box, removable: np.ndarray) -> np.ndarray:
+        """The hull's occupancy over ``box`` without the ``removable`` voxels that no silhouette needs;
+        ``depth_kept`` is the depth of what stays fixed (the original, less the part that goes away)."""
         spec, h = original.spec, original.spec.voxel_size
-        removable = new
         nbox = bounding_box(removable)
         ext = max(sl.stop - sl.start for sl in nbox)
         r_cap = float(min(self.max_radius_voxels, max(2.0, 0.5 * ext)))
@@ -144,11 +164,10 @@ class FitReconstructor:
         in_w = tuple(slice(i.start - w.start, i.stop - w.start) for i, w in zip(inner, wbox))
         rem_w = np.zeros(occ_w.shape, bool)
         rem_w[in_w] = removable[in_box]  # removable voxels lie in ``box`` and in ``nbox`` ⊂ ``wbox``
-        fixed_depth = depth_o
         # Balls inside the removable part only: a thick original body must not lend its big balls to the
         # hull's phantom next to it (the skirt that every view sees hidden behind the new part).
         solid = occ_w & rem_w if self.own_balls else occ_w
-        occ_w &= self._keep(self._radius(solid, r_cap), occ_w, rem_w, wbox, edited, original_views, fixed_depth,
+        occ_w &= self._keep(self._radius(solid, r_cap), occ_w, rem_w, wbox, edited, original_views, depth_kept,
                             spec, h)
         out = hull.sdf_in(box) < 0
         out[in_box] = occ_w[in_w]
@@ -159,12 +178,12 @@ class FitReconstructor:
         disc in the voxel's own piece of its horizontal slice, so that a dome's small top slices count as
         fully as its wide middle ones (in voxels, a ray through a dome's top is explained by a wider slice
         behind it and the cap goes: measured 0.85 of carving's Chamfer against 0.67)."""
+        if self.prior == "ellipses":
+            return slice_ellipses(solid)
         rho = opening_radius(solid, r_cap, slices=self.prior == "slices", tol=self.ball_tol)
         if self.prior != "slices":
             return rho
-        flat = np.zeros((3, 3, 3), bool)
-        flat[:, 1, :] = ndimage.generate_binary_structure(2, 1)  # connected within a y-slice only
-        labels, n = ndimage.label(solid, structure=flat)
+        labels, n = _slice_pieces(solid)
         if n == 0:
             return rho
         top = np.asarray(ndimage.maximum(rho, labels, index=np.arange(1, n + 1)), np.float32)
@@ -221,6 +240,36 @@ class FitReconstructor:
         return np.ravel_multi_index(tuple(local_idx.T), spec.shape)
 
 
+def _slice_pieces(solid: np.ndarray) -> tuple[np.ndarray, int]:
+    """Labels of the pieces of each horizontal (y) slice of ``solid`` (4-connected in the slice)."""
+    flat = np.zeros((3, 3, 3), bool)
+    flat[:, 1, :] = ndimage.generate_binary_structure(2, 1)
+    return ndimage.label(solid, structure=flat)
+
+
+def slice_ellipses(solid: np.ndarray) -> np.ndarray:
+    """ρ per voxel of ``solid``: 1 inside the ellipse of its piece of its horizontal slice, less outside.
+    Each piece's ellipse has the piece's centroid and second moments, scaled to be inscribed in a
+    rectangle of the same moments (a rectangle's or a disc's piece gives its inscribed ellipse or the
+    disc itself); ρ = √(3 / q) for q = dᵀΣ⁻¹d > 3, d the offset from the centroid."""
+    labels, n = _slice_pieces(solid)
+    rho = np.zeros(solid.shape, np.float32)
+    if n == 0:
+        return rho
+    idx = np.nonzero(solid)
+    lab = labels[idx] - 1
+    x, z = idx[0].astype(np.float64), idx[2].astype(np.float64)
+    count = np.bincount(lab, minlength=n)
+    mx, mz = (np.bincount(lab, v, n) / count for v in (x, z))
+    dx, dz = x - mx[lab], z - mz[lab]
+    # + 1/12: a voxel is a unit cell, not a point (a one-voxel piece gets a unit-cell ellipse)
+    sxx, szz, sxz = (np.bincount(lab, v, n) / count for v in (dx * dx + 1 / 12, dz * dz + 1 / 12, dx * dz))
+    det = np.maximum(sxx * szz - sxz * sxz, 1e-12)
+    q = (dx * dx * szz[lab] - 2 * dx * dz * sxz[lab] + dz * dz * sxx[lab]) / det[lab]
+    rho[idx] = np.sqrt(3.0 / np.maximum(q, 3.0)).astype(np.float32)
+    return rho
+
+
 def opening_radius(solid: np.ndarray, r_max: float, slices: bool = False, tol: float = 1.0) -> np.ndarray:
     """ρ (voxels) per voxel of a bool grid: the radius of the largest ball inside ``solid`` (voxel centres
     strictly closer to its centre than its radius) that holds the voxel; 0 off ``solid``.
@@ -249,6 +298,14 @@ def _levels(r_max: float) -> list[float]:
         out.append(r)
         r += 0.5 if r < 4 else max(0.5, round(r / 8 * 2) / 2)
     return out
+
+
+def _without(original: Field, removed: np.ndarray) -> Field:
+    """The original with the ``removed`` voxels (A³ bool) emptied: a patch over their box, no A³ copy."""
+    box = bounding_box(removed)
+    sdf = owned(original.sdf_in(box))
+    sdf[removed[box]] = original.trunc
+    return PatchedField(original, box, sdf, owned(original.color_in(box)))
 
 
 def _box_of(flat: np.ndarray, spec: GridSpec) -> Box:

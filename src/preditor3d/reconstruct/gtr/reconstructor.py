@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ...fields.mesh import DEFAULT_TRUNC_VOXELS
-from ...types import Field, GridSpec, Views
+from ...types import Field, GridSpec, Mask3D, Views
 from .cameras import GTRCameras, gtr_inputs
 
 if TYPE_CHECKING:
@@ -279,7 +279,9 @@ class GTRReconstructor:
             out = refine_texture(out, views, steps=self.config.refine_steps)
         return out
 
-    def reconstruct(self, edited: Views, original_views: Views, original: Field, user_masks: np.ndarray) -> GTRField:
-        """The protocol's call: GTR on the edited views, on the original field's grid."""
+    def reconstruct(self, edited: Views, original_views: Views, original: Field, user_masks: np.ndarray,
+                    removed: Mask3D | None = None) -> GTRField:
+        """The protocol's call: GTR on the edited views, on the original field's grid (a feed-forward model
+        of the whole object: ``removed`` is not used)."""
         original_views.check_matches(edited)
         return self.reconstruct_views(edited, original.spec)
