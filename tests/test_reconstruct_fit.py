@@ -48,7 +48,8 @@ def scene():
     fit = FitReconstructor()
     out["fit"] = fit.reconstruct(views_e, views_o, field_o, masks)
     out["hull"] = fit.carve.reconstruct(views_e, views_o, field_o, masks)  # the hull fit starts from
-    out["fit_balls"] = FitReconstructor(prior="balls").reconstruct(views_e, views_o, field_o, masks)
+    for prior in ("balls", "discs"):
+        out[f"fit_{prior}"] = FitReconstructor(prior=prior).reconstruct(views_e, views_o, field_o, masks)
     return out
 
 
@@ -56,12 +57,12 @@ def _iou(a, b) -> float:
     return float((a & b).sum() / max((a | b).sum(), 1))
 
 
-@pytest.mark.parametrize("prior, extra", [("slices", 0.25), ("balls", 0.2)])
+@pytest.mark.parametrize("prior, extra", [("slices", 0.25), ("discs", 0.25), ("balls", 0.2)])
 def test_the_added_ball_is_a_ball_not_the_hull(scene, prior, extra):
     s = scene
     near = ndimage.binary_dilation(s["ball"].sdf < 0, iterations=4)
     truth = (s["truth"].sdf < 0) & near
-    carve, fit = (s["carve"].sdf < 0) & near, (s["fit" if prior == "slices" else "fit_balls"].sdf < 0) & near
+    carve, fit = (s["carve"].sdf < 0) & near, (s[{"slices": "fit"}.get(prior, f"fit_{prior}")].sdf < 0) & near
     assert _iou(fit, truth) > _iou(carve, truth) and _iou(fit, truth) > 0.85
     # the hull's extra volume (its corners, seen from 45°, and the skirt every view sees hidden under the
     # ball) is gone, at the price of a few voxels where the ball meets the pedestal (a ball is exact for
@@ -149,19 +150,18 @@ def test_opening_radius_of_a_ball_and_of_the_hull_of_a_ball():
 
 
 def test_slice_ellipses_of_a_rectangle_and_of_a_disc():
-    """Each piece of a horizontal slice is measured against its moments' ellipse: a 30 × 12 rectangle's
-    inscribed ellipse counts fully and its corners less (a hull slice is such a rectangle around the
-    true disc); a disc's inner 0.8 of its radius counts fully and its rim 0.87 (√3/2); pieces of one
-    slice and of other slices are measured apart."""
+    """Each piece of a horizontal slice is measured against the ellipse inscribed in its bounding
+    rectangle: a 29 × 11 rectangle's inscribed ellipse counts fully and its corners less (about 1/√2 at
+    the very corner); a disc counts fully throughout; pieces of one slice and of other slices apart."""
     g = np.indices((60, 3, 60)).astype(float)
     rect = (np.abs(g[0] - 20) <= 14.5) & (np.abs(g[2] - 12) <= 5.5) & (g[1] == 0)
     disc = ((g[0] - 45) ** 2 + (g[2] - 45) ** 2 < 8 ** 2) & (g[1] == 0)
     disc_above = ((g[0] - 20) ** 2 + (g[2] - 12) ** 2 < 4 ** 2) & (g[1] == 2)
     rho = slice_ellipses(rect | disc | disc_above)
-    inside = ((g[0] - 20) / 15) ** 2 + ((g[2] - 12) / 6) ** 2 <= 0.8
-    assert (rho[rect & inside] == 1).all() and rho[rect & ~inside].min() < 0.8
-    core = ((g[0] - 45) ** 2 + (g[2] - 45) ** 2 < 6.4 ** 2) & (g[1] == 0)
-    assert (rho[core] == 1).all() and rho[disc].min() > 0.85 and rho[disc_above].min() > 0.85
+    q = ((g[0] - 20) / 14.5) ** 2 + ((g[2] - 12) / 5.5) ** 2  # half-widths to the voxels' outer faces
+    assert (rho[rect & (q <= 1)] == 1).all() and (rho[rect & (q > 1)] < 1).all()
+    assert abs(rho[rect].min() - 1 / np.sqrt((14 / 14.5) ** 2 + (5 / 5.5) ** 2)) < 1e-6
+    assert rho[disc].min() > 0.95 and rho[disc_above].min() > 0.95
     assert (rho[~(rect | disc | disc_above)] == 0).all()
 
 

@@ -7,16 +7,19 @@ matter hanging in front of the original in every view (carving with ``hidden_add
 a new head in front of the body), and then takes the *smoothest* shape inside H whose silhouettes are
 still those of the edited views:
 
-1. **Largest discs.** Every new voxel x of H (solid in H, empty in the original) gets the radius of the
-   largest disc, in its horizontal slice, inside the new part of H that holds x (the slice's *opening
-   function*: one Euclidean distance transform per radius level), divided by the radius of the largest
-   disc of its piece of that slice: ρ(x) = 1 on each slice's inscribed disc, less towards its corners.
-   An upright sphere, cylinder, cone or torus is a stack of discs, and so is what is left of it. The
-   discs stay out of the original's volume, so a thick body cannot lend them to the hull's phantom next
-   to it (the skirt that every view sees hidden behind an added ball). With ``prior="balls"``, ρ is the
-   radius (voxels) of the largest 3D ball instead: exact on spheres, rounder on cones and cylinder ends.
-   With ``prior="ellipses"``, each piece of a slice is its moments' ellipse (:func:`slice_ellipses`):
-   closer on cones, cylinders and elongated parts, further on spheres (issue 10's note).
+1. **Inscribed ellipses and largest discs.** Every new voxel x of H (solid in H, empty in the original)
+   is measured in its piece of its horizontal slice (the new part of H there). Four views around the
+   vertical axis bound that piece by a rectangle, and the roundest shape that fills a rectangle is its
+   inscribed ellipse: ρ_e(x) = 1 inside it, 1/√q outside (q: the offset from the centre in
+   half-widths). Where the original bites into the piece, its bounding rectangle overstates it, so x
+   is also measured by the largest disc inside the piece that holds x (the slice's *opening
+   function*: one Euclidean distance transform per radius level), as a share of the piece's largest
+   disc: ρ_d(x). ρ = min(ρ_e, ρ_d) is 1 on each piece's inscribed ellipse within its discs, less
+   towards its corners. An upright sphere, cylinder, cone, ellipsoid or torus is a stack of such
+   slices, and so is what is left of it. The pieces stay out of the original's volume, so a thick body
+   cannot lend its width to the hull's phantom next to it (the skirt that every view sees hidden behind
+   an added ball). ``prior`` picks ρ_e or ρ_d alone, or the radius of the largest 3D ball (``balls``:
+   exact on spheres, rounder on cones and cylinder ends).
 2. **Silhouette radius.** Each pixel p that shows new content in an edited view (new silhouette, or a
    changed colour) needs one new voxel on its ray in front of the original surface: the largest ρ it
    allows is r(p) = max ρ over those voxels. A voxel's threshold τ(x) is the smallest r(p) over the
@@ -36,11 +39,12 @@ Why this and not an SDF optimised against silhouette losses with a curvature pri
 silhouettes only, and the usual minimal-surface prior under silhouette constraints degenerates (the
 least-area shape inside a sphere's hull that keeps its silhouettes is a thin diagonal sheet; Kolev and
 Cremers need a volume term against it), while a Willmore-type prior that does prefer the sphere is a
-stiff fourth-order flow. The largest-disc prior is what "as round as the silhouettes allow" means for
-views around a vertical axis: per slice, the four views bound a near-rectangle and the disc is the
-roundest shape that fills it; direct (a few distance transforms, no iterations to converge,
-numpy/scipy only; about 1 s at A = 128). It cannot create concavities no silhouette shows (a torus's
-hole seen by no view stays filled), and it rounds boxes that the hull had right.
+stiff fourth-order flow. The inscribed-ellipse prior is what "as round as the silhouettes allow" means
+for views around a vertical axis: per slice, the four views bound a near-rectangle and its inscribed
+ellipse is the roundest shape that fills it; direct (a few distance transforms, no iterations to
+converge, numpy/scipy only; about 1 s at A = 128). It cannot create concavities no silhouette shows (a
+torus's hole seen by no view stays filled), and it rounds boxes that the hull had right (four views
+cannot tell a box's slice from its inscribed ellipse's).
 """
 
 from __future__ import annotations
@@ -78,10 +82,11 @@ class FitReconstructor:
     """Largest ball radius (voxels) considered; bigger balls change nothing at the sizes of an edit."""
     smooth: float = 0.75
     """Gaussian sigma (voxels) on the distance transform of the new occupancy."""
-    prior: Literal["slices", "balls", "ellipses"] = "slices"
-    """``slices``: discs in each horizontal slice, each slice's largest disc counting fully; ``balls``:
-    largest 3D balls (exact on spheres, rounds cones and cylinder ends); ``ellipses``: each slice piece's
-    moments ellipse (issue 10's note has all three)."""
+    prior: Literal["slices", "discs", "ellipses", "balls"] = "slices"
+    """``slices``: each piece of a horizontal slice is the ellipse inscribed in its bounding rectangle,
+    within its largest discs (the lesser of ``ellipses`` and ``discs``); ``discs``: the largest discs of
+    each piece, its largest counting fully; ``ellipses``: the inscribed ellipses alone; ``balls``: the
+    largest 3D balls (exact on spheres, rounds cones and cylinder ends). Issue 10's note has all four."""
     ball_tol: float = 0.0
     """Voxels within this much (voxels) beyond a ball's radius still count as in it (digital staircase)."""
     slack: float = 1.0
@@ -174,22 +179,25 @@ class FitReconstructor:
         return out
 
     def _radius(self, solid: np.ndarray, r_cap: float) -> np.ndarray:
-        """ρ per voxel of ``solid`` for the prior. ``slices``: the disc radius as a share of the largest
+        """ρ per voxel of ``solid`` for the prior. ``discs``: the disc radius as a share of the largest
         disc in the voxel's own piece of its horizontal slice, so that a dome's small top slices count as
         fully as its wide middle ones (in voxels, a ray through a dome's top is explained by a wider slice
-        behind it and the cap goes: measured 0.85 of carving's Chamfer against 0.67)."""
+        behind it and the cap goes: measured 0.85 of carving's Chamfer against 0.67). ``slices``: the
+        lesser of that and :func:`slice_ellipses`: the ellipse gives an elongated piece its shape (the
+        discs alone leave a stadium), the discs keep a piece that the original bites into from taking
+        the bitten corner (its bounding rectangle's ellipse alone would)."""
         if self.prior == "ellipses":
             return slice_ellipses(solid)
-        rho = opening_radius(solid, r_cap, slices=self.prior == "slices", tol=self.ball_tol)
-        if self.prior != "slices":
-            return rho
+        if self.prior == "balls":
+            return opening_radius(solid, r_cap, tol=self.ball_tol)
+        rho = opening_radius(solid, r_cap, slices=True, tol=self.ball_tol)
         labels, n = _slice_pieces(solid)
         if n == 0:
             return rho
         top = np.asarray(ndimage.maximum(rho, labels, index=np.arange(1, n + 1)), np.float32)
         out = np.zeros_like(rho)
         out[solid] = rho[solid] / np.maximum(top[labels[solid] - 1], 1e-6)
-        return out
+        return out if self.prior == "discs" else np.minimum(out, slice_ellipses(solid))
 
     def _keep(self, rho: np.ndarray, occ_w: np.ndarray, removable: np.ndarray, wbox: Box, edited: Views,
               original_views: Views, depth_fixed: np.ndarray, spec: GridSpec, h: float) -> np.ndarray:
@@ -248,25 +256,26 @@ def _slice_pieces(solid: np.ndarray) -> tuple[np.ndarray, int]:
 
 
 def slice_ellipses(solid: np.ndarray) -> np.ndarray:
-    """ρ per voxel of ``solid``: 1 inside the ellipse of its piece of its horizontal slice, less outside.
-    Each piece's ellipse has the piece's centroid and second moments, scaled to be inscribed in a
-    rectangle of the same moments (a rectangle's or a disc's piece gives its inscribed ellipse or the
-    disc itself); ρ = √(3 / q) for q = dᵀΣ⁻¹d > 3, d the offset from the centroid."""
+    """ρ per voxel of ``solid``: 1 inside the ellipse inscribed in the bounding rectangle of its piece of
+    its horizontal slice, 1/√q outside, q = (dx/a)² + (dz/b)² the offset from the rectangle's centre in
+    half-widths (a, b, voxel faces included). Four views around the vertical axis bound each slice of
+    the hull by such a rectangle, and its inscribed ellipse is the roundest shape that fills it."""
     labels, n = _slice_pieces(solid)
     rho = np.zeros(solid.shape, np.float32)
     if n == 0:
         return rho
     idx = np.nonzero(solid)
     lab = labels[idx] - 1
-    x, z = idx[0].astype(np.float64), idx[2].astype(np.float64)
-    count = np.bincount(lab, minlength=n)
-    mx, mz = (np.bincount(lab, v, n) / count for v in (x, z))
-    dx, dz = x - mx[lab], z - mz[lab]
-    # + 1/12: a voxel is a unit cell, not a point (a one-voxel piece gets a unit-cell ellipse)
-    sxx, szz, sxz = (np.bincount(lab, v, n) / count for v in (dx * dx + 1 / 12, dz * dz + 1 / 12, dx * dz))
-    det = np.maximum(sxx * szz - sxz * sxz, 1e-12)
-    q = (dx * dx * szz[lab] - 2 * dx * dz * sxz[lab] + dz * dz * sxx[lab]) / det[lab]
-    rho[idx] = np.sqrt(3.0 / np.maximum(q, 3.0)).astype(np.float32)
+    centre, half = [], []
+    for axis in (0, 2):
+        c = idx[axis].astype(np.float64)
+        lo, hi = np.full(n, np.inf), np.full(n, -np.inf)
+        np.minimum.at(lo, lab, c)
+        np.maximum.at(hi, lab, c)
+        centre.append((lo + hi) / 2)
+        half.append((hi - lo) / 2 + 0.5)
+    q = sum(((idx[axis] - centre[k][lab]) / half[k][lab]) ** 2 for k, axis in enumerate((0, 2)))
+    rho[idx] = np.sqrt(1.0 / np.maximum(q, 1.0)).astype(np.float32)
     return rho
 
 
