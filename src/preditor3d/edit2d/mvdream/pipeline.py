@@ -334,7 +334,7 @@ class MVDreamEditor:
         h, w = x0.shape[-2:]
 
         # 2. Masks at latent resolution; per-row conditioning of the batch.
-        pix = torch.from_numpy(masks_np).to(self.device)  # (R,N,H,W)
+        pix = torch.tensor(masks_np, device=self.device)  # (R,N,H,W); a copy: the user masks are read-only
         lat_mask = latent_masks(pix, (h, w))  # (R,N,h,w) bool
         s_i, b_i, g_i, v_i = (a.to(self.device) for a in layout.grid())
         prompt_index = torch.where(g_i == 0, torch.zeros_like(b_i), 1 + b_i)  # ∅ | source | target r
