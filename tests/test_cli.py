@@ -163,6 +163,31 @@ def test_edit_plain_output_and_merge_modes(case, tmp_path, capsys):
         assert stdout.startswith(f"wrote {out}") and out.is_file()
 
 
+def test_edit_reads_make_case_region_folders(case, tmp_path, capsys):
+    """``--regions DIR`` takes one set of region masks (for what goes and what comes alike), or DIR's
+    ``original/`` and ``edited/`` sets, as ``make-case`` writes them: nothing came here, so M_e is empty."""
+    both = tmp_path / "regions"
+    shutil.copytree(case["masks"], both / "original")
+    (both / "edited").mkdir()
+    for png in case["masks"].glob("view_*.png"):
+        Image.fromarray(np.zeros(np.asarray(Image.open(png)).shape[:2], np.uint8)).save(both / "edited" / png.name)
+    voxels = {}
+    for name, regions in (("one", case["masks"]), ("two", both)):
+        out = tmp_path / f"{name}.glb"
+        code, stdout, err = run_main(["edit", case["mesh"], "--masks", case["masks"], "--edited-views",
+                                      case["edited"], "--regions", regions, "--resolution", 32, "--json",
+                                      "--out", out], capsys)
+        assert code == 0, err
+        voxels[name] = json.loads(stdout)["voxels"]
+    assert voxels["one"]["M_e"] > 0 and voxels["two"]["M_e"] == 0
+    assert voxels["two"]["M_i"] == voxels["one"]["M_i"] > 0
+    for png in (both / "edited").glob("*.png"):  # both sets empty: nothing to edit
+        shutil.copy(png, both / "original" / png.name)
+    expect_error(["edit", case["mesh"], "--masks", case["masks"], "--edited-views", case["edited"], "--regions",
+                  both, "--out", tmp_path / "none.glb"], capsys, tmp_path / "none.glb", tmp_path,
+                 "all region masks in")
+
+
 # ----------------------------------------------------------------------------------------------- errors
 def masks_folder(folder: Path, kind: str) -> Path:
     m = folder / f"masks-{kind}"

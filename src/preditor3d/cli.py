@@ -154,7 +154,8 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--device", default="cpu", help="torch device for learned stages: cpu, cuda, cuda:N or mps")
     e.add_argument("--regions", default="change", help="how the changed region is found in 2D: 'change' "
                    "(what differs inside your masks), 'grounded' (Grounding DINO + SAM 2 on the prompt's "
-                   "changing words) or a folder of region masks named like the views")
+                   "changing words) or a folder of region masks named like the views (one set for what "
+                   "goes and what comes, or its original/ and edited/ subfolders, as make-case writes)")
     e.add_argument("--weights-dino", metavar="PATH", help="folder with Grounding DINO weights "
                    "(IDEA-Research/grounding-dino-tiny), for --regions grounded")
     e.add_argument("--weights-sam", metavar="PATH", help="folder with SAM 2 weights in transformers format "
@@ -441,6 +442,11 @@ def _cmd_edit(args) -> int:
     elif args.regions == "grounded":
         detector = DETECTORS.create("grounded", device=args.device, weights_dino=args.weights_dino,
                                     weights_sam=args.weights_sam)
+    elif (regions_dir / "original").is_dir() and (regions_dir / "edited").is_dir():  # make-case's layout
+        went, came = (read_masks(regions_dir / sub, views.rig, allow_empty=True) for sub in ("original", "edited"))
+        if not (went.any() or came.any()):
+            raise CliError(f"all region masks in {regions_dir} are empty: paint what goes or what comes in white")
+        detector = GivenRegions(went, came)
     else:
         detector = GivenRegions(read_masks(regions_dir, views.rig))
     if masks is None and args.masks == "auto":  # ground the concept that goes away on the original views

@@ -190,9 +190,10 @@ def mask_from_image(img: Image.Image) -> np.ndarray:
     return _unit_array(grey_img) > 127 / 255  # no alpha here: grey_img is L, 1-bit-as-L, I;16, I or F
 
 
-def read_masks(folder: str | Path, rig: Rig) -> np.ndarray:
+def read_masks(folder: str | Path, rig: Rig, allow_empty: bool = False) -> np.ndarray:
     """Read one mask image per view of ``rig`` (named like the views); (N,H,W) bool, > 50 % is inside
-    (:func:`mask_from_image`)."""
+    (:func:`mask_from_image`). All empty is an error unless ``allow_empty`` (one of two region sets:
+    nothing came in a removal, nothing went in an addition)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise ViewsError(f"masks folder not found: {folder}" if not folder.exists() else f"{folder} is not a folder")
@@ -213,6 +214,6 @@ def read_masks(folder: str | Path, rig: Rig) -> np.ndarray:
             raise ViewsError(f"mask {folder / name} is not a single image of {w}×{h} pixels")
         masks.append(m)
     out = np.stack(masks)
-    if not out.any():
+    if not out.any() and not allow_empty:
         raise ViewsError(f"all masks in {folder} are empty: paint the region to edit in white")
     return out
