@@ -76,6 +76,35 @@ def test_the_reconstruction_is_told_what_goes_away(hat_removal):
     np.testing.assert_array_equal(r.m_i.data, results["average"].m_i.data)
 
 
+def test_a_replaced_part_leaves_none_of_its_triangles_inside_the_new_one(tmp_path):
+    """The character's antenna replaced by a box that holds it: carving keeps the antenna's voxels solid
+    inside the box's hull, and its tip's distance unchanged where nothing new lies beside it, so its own
+    triangles stayed (a purple spot on the orange box). Told what goes away, carving re-distances them
+    and none of the antenna's triangles is left."""
+    from preditor3d.evaluate.runner import RECON_EXTRACT
+    from preditor3d.gtedit import load_case, make_cases
+    from preditor3d.reconstruct import CarveReconstructor
+    from preditor3d.segment import GivenRegions
+
+    case = load_case(make_cases(tmp_path, meshes=["character"], kinds=("replace",))[0].dir)
+    original = load_asset(case.dir / "original.glb")
+    views = render(original, case.edited_views().rig)
+    regions = case.regions()
+    detector = GivenRegions(regions.original, regions.edited)
+
+    class Blind(CarveReconstructor):
+        def reconstruct(self, *args, removed=None):
+            return super().reconstruct(*args)
+
+    faces = {}
+    for name, rec in (("told", CarveReconstructor()), ("blind", Blind())):
+        config = EditConfig(resolution=128, progress=False, extract=RECON_EXTRACT)
+        r = run_edit(original, case.user_masks(), ProvidedEditor(case.edited_views()),
+                     detector, rec, config=config, original_views=views)
+        faces[name] = len(r.meshes["antenna"].faces) if "antenna" in r.meshes else 0
+    assert faces["blind"] > 0 and faces["told"] == 0
+
+
 def test_removal_keeps_the_rest_exactly(hat_removal):
     """Outside the decoded region the output is the input's own triangles, unchanged."""
     asset, views, edited, masks, gt, results = hat_removal

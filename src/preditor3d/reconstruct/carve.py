@@ -71,8 +71,9 @@ class CarveReconstructor:
 
     def reconstruct(self, edited: Views, original_views: Views, original: Field, user_masks: np.ndarray,
                     removed: Mask3D | None = None) -> Field:
-        """``removed`` (the part that goes away) is not used: carving keeps an original voxel unless a view
-        shows background at it or sees past it."""
+        """``removed``: the part that goes away (M_i lifted before the reconstruction). Carving keeps an
+        original voxel unless a view shows background at it or sees past it; where new matter came, the
+        part's voxels that stay solid are re-distanced and painted with the new matter around them."""
         rig = original_views.rig
         # The run checked both where it started (a no-op then); direct callers get the same messages.
         original_views.check_matches(edited)
@@ -110,12 +111,20 @@ class CarveReconstructor:
         occ_e = np.where(occ_o, ~(empty_bg | empty_ray), fill & grown)
 
         flip = cand[occ_e != occ_o]
-        zone_box = self._zone_box(spec, original.trunc, flip) if len(flip) else None
+        redo = flip
+        if removed is not None and (occ_e & ~occ_o).any():
+            if removed.spec != spec:
+                raise ValueError("removed must be on the original field's grid (GridSpec)")
+            # The part that goes away, where the hull keeps it solid, is inside the new matter now: its
+            # distance is re-computed with it (else its own surface, the old antenna's tip in the new box,
+            # stays the original's and its triangles are kept) and its surface painted from the views.
+            redo = np.union1d(flip, cand[occ_e & occ_o & removed.data.ravel()[cand]])
+        zone_box = self._zone_box(spec, original.trunc, redo) if len(redo) else None
         # Everything written lies in the box of T and of the re-distanced zone; one voxel more holds the
         # neighbours the colour's gradient reads. Field_e is Field_i plus that box (no A³ copies).
         box = bounding_box_of(spec, cand, None if zone_box is None else (zone_box, None), pad=1)
         sdf = owned(original.sdf_in(box))
-        zone = self._resample_sdf(sdf, box, original, flip, zone_box) if len(flip) else None
+        zone = self._resample_sdf(sdf, box, original, flip, zone_box, redo) if len(redo) else None
         if zone is not None:
             # Re-distanced voxels of T in blocks skipped as inert may now lie on the surface: colour them too.
             extra = _zone_voxels(spec, zone)
@@ -140,18 +149,21 @@ class CarveReconstructor:
         return tuple(slice(a, b) for a, b in zip(lo, hi))
 
     def _resample_sdf(self, patch: np.ndarray, patch_box: tuple[slice, slice, slice], original: Field,
-                      flip: np.ndarray, box: tuple[slice, slice, slice]
+                      flip: np.ndarray, box: tuple[slice, slice, slice], redo: np.ndarray | None = None
                       ) -> tuple[tuple[slice, slice, slice], np.ndarray]:
         """Signed distance from the new occupancy (the original's with the ``flip`` voxels toggled),
-        written (into ``patch``, the sdf over ``patch_box``) where it can differ from the original; returns
-        that zone as (``box``, bool array over it).
+        written (into ``patch``, the sdf over ``patch_box``) near the ``redo`` voxels (the flips by
+        default: where it can differ from the original); returns that zone as (``box``, bool array over
+        it).
 
         The distance transform runs per cluster of flips, in the cluster's box grown by twice the zone's
         reach: scattered flips (collateral damage far apart) cost a few small boxes, not their common
         bounding box."""
         spec, h, trunc = original.spec, original.spec.voxel_size, original.trunc
         r = int(np.ceil(trunc / h)) + 2
-        idx = np.stack(np.unravel_index(flip, spec.shape), axis=1)
+        redo = flip if redo is None else redo
+        idx = np.stack(np.unravel_index(redo, spec.shape), axis=1)
+        flips = np.stack(np.unravel_index(flip, spec.shape), axis=1)
         lo = np.array([sl.start for sl in box])
         zone = np.zeros(tuple(sl.stop - sl.start for sl in box), dtype=bool)
         for group in _clusters(idx, 2 * r):  # a handful of clusters, not voxels
@@ -159,9 +171,10 @@ class CarveReconstructor:
             g_hi = np.minimum(idx[group].max(axis=0) + 2 * r + 1, spec.resolution)
             g_box = tuple(slice(int(a), int(b)) for a, b in zip(g_lo, g_hi))
             occ = original.sdf[g_box] < 0
+            local_flips = flips - g_lo
+            inb = np.all((local_flips >= 0) & (local_flips < g_hi - g_lo), axis=1)
+            occ[tuple(local_flips[inb].T)] ^= True  # every flip in the box, this cluster's or not
             local_idx = idx - g_lo
-            inb = np.all((local_idx >= 0) & (local_idx < g_hi - g_lo), axis=1)
-            occ[tuple(local_idx[inb].T)] ^= True  # every flip in the box, this cluster's or not
             d_out = ndimage.distance_transform_edt(~occ)
             d_in = ndimage.distance_transform_edt(occ)
             local = np.where(occ, -(d_in - 0.5), d_out - 0.5) * h
