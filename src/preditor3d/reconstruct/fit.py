@@ -25,7 +25,7 @@ still those of the edited views:
    allows is r(p) = max ρ over those voxels. A voxel's threshold τ(x) is the smallest r(p) over the
    views in which it can be what the pixel shows.
 3. **Keep** the new voxels with ρ(x) ≥ τ(x) (the voxel achieving r(p) always passes, so every
-   new-content pixel keeps a voxel): each slice is its inscribed disc, grown only where a view's
+   new-content pixel keeps a voxel): each slice is its inscribed ellipse, grown only where a view's
    silhouette needs a corner or an edge. A new voxel that no view can show (hidden behind the original in
    every view that would see it) has no evidence and goes too. Voxels the original holds are kept,
    except those of the part that goes away (``removed``: M_i, which the pipeline lifts before
