@@ -14,7 +14,7 @@ from preditor3d.cameras import four_view_rig
 from preditor3d.fields import from_mesh
 from preditor3d.reconstruct import RECONSTRUCTORS, CarveReconstructor
 from preditor3d.render import render
-from preditor3d.types import Field, GridSpec
+from preditor3d.types import Field, GridSpec, Mask3D
 from preditor3d.voxels import hull_candidates, project, visibility
 
 
@@ -157,6 +157,13 @@ def test_shape_errors(scene):
     small = render(asset_from_parts(s["both"]), four_view_rig(0.6, 64))
     with pytest.raises(ValueError, match="edited views"):
         CarveReconstructor().reconstruct(small, s["views_hat"], s["field_hat"], s["masks"])
+
+
+def test_removed_must_be_on_the_grid(scene):
+    s = scene
+    other = Mask3D(GridSpec.unit(16), np.zeros((16,) * 3, bool))
+    with pytest.raises(ValueError, match="removed must be on the original field's grid"):
+        CarveReconstructor().reconstruct(s["views_body"], s["views_hat"], s["field_hat"], s["masks"], removed=other)
 
 
 def test_works_without_depth_on_the_original_views(scene):

@@ -77,6 +77,8 @@ class CarveReconstructor:
         rig = original_views.rig
         # The run checked both where it started (a no-op then); direct callers get the same messages.
         original_views.check_matches(edited)
+        if removed is not None and removed.spec != original.spec:
+            raise ValueError("removed must be on the original field's grid (GridSpec)")
         masks = np.asarray(UserMasks.of(user_masks, original_views, allow_empty=True))
         spec, h = original.spec, original.spec.voxel_size
         tol = self.tol_voxels * h
@@ -113,8 +115,6 @@ class CarveReconstructor:
         flip = cand[occ_e != occ_o]
         redo = flip
         if removed is not None and (occ_e & ~occ_o).any():
-            if removed.spec != spec:
-                raise ValueError("removed must be on the original field's grid (GridSpec)")
             # The part that goes away, where the hull keeps it solid, is inside the new matter now: its
             # distance is re-computed with it (else its own surface, the old antenna's tip in the new box,
             # stays the original's and its triangles are kept) and its surface painted from the views.

@@ -110,6 +110,8 @@ class FitReconstructor:
         """``removed``: the part that goes away (M_i lifted on the original before the reconstruction);
         its voxels in the hull are shaped like new ones, so a new part takes the old one's place only as
         far as its silhouettes need (a cone replacing a wider box head is a cone, not the box's corners)."""
+        if removed is not None and removed.spec != original.spec:
+            raise ValueError("removed must be on the original field's grid (GridSpec)")
         hull = self.carve.reconstruct(edited, original_views, original, user_masks)
         if hull is original:
             return original
@@ -127,8 +129,6 @@ class FitReconstructor:
         new = occ_h & ~occ_o
         depth_kept = depth_o
         if removed is not None and self.reshape_removed:
-            if removed.spec != spec:
-                raise ValueError("removed must be on the original field's grid (GridSpec)")
             going = occ_h & occ_o & removed.data[box]
             if going.any() and new.any():  # the old part's voxels are free; what stays is seen past them
                 new = new | going
