@@ -186,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         ratio = (np.mean([s.chamfer_inside_outer_e3 for s in g])
                  / np.mean([carve[s.case].chamfer_inside_outer_e3 for s in g]))
-        print(f"\n{group}: mean CD fit/carve = {ratio:.2f} (target ≤ 0.6); "
+        print(f"\n{group}: mean CD fit/carve = {ratio:.3f} (target ≤ 0.6); "
               f"IoU between {np.mean([s.iou_between for s in g]):.3f} vs {np.mean([carve[s.case].iou_between for s in g]):.3f}, "
               f"above {np.mean([s.iou_above for s in g]):.3f} vs {np.mean([carve[s.case].iou_above for s in g]):.3f}; "
               f"max seconds fit {max(s.seconds_reconstruct for s in g):.1f}"
