@@ -316,13 +316,13 @@ BETWEEN_VIEWS: tuple[tuple[float, float], ...] = ((45, 15), (135, 15), (225, 15)
 ABOVE_VIEWS: tuple[tuple[float, float], ...] = ((45, 60), (225, 60), (0, 85))
 #: The views of the bench's figure (45°, 135°, from above).
 FIGURE_VIEWS: tuple[tuple[float, float], ...] = ((45, 15), (135, 15), (45, 70))
-#: Reconstruction backends ``bench`` compares by default (``gtr`` joins them when its weights are given).
 #: How :func:`score_reconstruction` decodes the output: cut and stitched along one line (the edit's
 #: default), not simplified (up to half a voxel of noise in a comparison of reconstructions), vertex
 #: colours. Not :data:`~preditor3d.extract.config.RAW`: beside the raw patch a coarse input loses whole
 #: faces that reach into the region (the character's flat top opens a pit of the mask's size, whatever
 #: the reconstruction: the truth's own field scored 1.21 there with it, 0.29 with the cut).
 RECON_EXTRACT = ExtractConfig(patch_colors="vertex", simplify=False)
+#: Reconstruction backends ``bench`` compares by default (``gtr`` joins them when its weights are given).
 RECONSTRUCTIONS = ("carve", "fit")
 #: Every reconstruction backend ``bench`` can compare.
 RECONSTRUCTION_CHOICES = ("carve", "fit", "gtr")

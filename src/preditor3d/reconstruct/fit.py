@@ -197,7 +197,7 @@ class FitReconstructor:
         top = np.asarray(ndimage.maximum(rho, labels, index=np.arange(1, n + 1)), np.float32)
         out = np.zeros_like(rho)
         out[solid] = rho[solid] / np.maximum(top[labels[solid] - 1], 1e-6)
-        return out if self.prior == "discs" else np.minimum(out, slice_ellipses(solid))
+        return out if self.prior == "discs" else np.minimum(out, slice_ellipses(solid, (labels, n)))
 
     def _keep(self, rho: np.ndarray, occ_w: np.ndarray, removable: np.ndarray, wbox: Box, edited: Views,
               original_views: Views, depth_fixed: np.ndarray, spec: GridSpec, h: float) -> np.ndarray:
@@ -255,12 +255,13 @@ def _slice_pieces(solid: np.ndarray) -> tuple[np.ndarray, int]:
     return ndimage.label(solid, structure=flat)
 
 
-def slice_ellipses(solid: np.ndarray) -> np.ndarray:
+def slice_ellipses(solid: np.ndarray, pieces: tuple[np.ndarray, int] | None = None) -> np.ndarray:
     """ρ per voxel of ``solid``: 1 inside the ellipse inscribed in the bounding rectangle of its piece of
     its horizontal slice, 1/√q outside, q = (dx/a)² + (dz/b)² the offset from the rectangle's centre in
     half-widths (a, b, voxel faces included). Four views around the vertical axis bound each slice of
-    the hull by such a rectangle, and its inscribed ellipse is the roundest shape that fills it."""
-    labels, n = _slice_pieces(solid)
+    the hull by such a rectangle, and its inscribed ellipse is the roundest shape that fills it.
+    ``pieces``: :func:`_slice_pieces` of ``solid``, where the caller has them."""
+    labels, n = _slice_pieces(solid) if pieces is None else pieces
     rho = np.zeros(solid.shape, np.float32)
     if n == 0:
         return rho
