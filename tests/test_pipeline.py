@@ -211,3 +211,38 @@ def test_core_imports_no_torch():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+def test_a_replaced_wheel_goes_whole(tmp_path, monkeypatch):
+    """The truck's back wheel replaced by a cone: the wheel's inner half is hidden in every view (behind
+    the wheel's face from the side, behind the body from the front and the other side), so visibility
+    lifting leaves it and it showed beside the cone from every other side. The wheel is a piece of its
+    own (triangles joined by corners); the edit takes it away (its pixels show background now), so the
+    reconstruction is told all of it goes and the merge empties it whole."""
+    import preditor3d.pipeline as pipeline
+    from preditor3d.evaluate.runner import RECON_EXTRACT, references
+    from preditor3d.fields import from_mesh
+    from preditor3d.gtedit import load_case, make_case, region_mask
+    from preditor3d.reconstruct import FitReconstructor
+    from preditor3d.segment import GivenRegions
+
+    case = load_case(make_case("truck", "replace", tmp_path / "truck-replace", seed=300).dir)  # the set's
+    refs = references(case)
+    original, edited = refs["original"], refs["truth"]  # the truth in the original's frame
+    views = render(original, case.edited_views().rig)
+    regions = case.regions()
+    config = EditConfig(resolution=64, progress=False, extract=RECON_EXTRACT)
+
+    def remnant() -> int:
+        r = run_edit(original, case.user_masks(), ProvidedEditor(case.edited_views()),
+                     GivenRegions(regions.original, regions.edited), FitReconstructor(), config=config,
+                     original_views=views)
+        spec = r.field_i.spec
+        old = (r.field_i.sdf < 0) & ~(from_mesh(edited, spec).sdf < 0) & region_mask(case, spec, margin_voxels=2).data
+        assert old.sum() > 300  # the wheel's volume that the cone does not hold
+        return int(((r.merged.sdf < 0) & old).sum())
+
+    whole = remnant()
+    monkeypatch.setattr(pipeline.MeshPieces, "of", classmethod(lambda cls, asset, views: None))
+    seen_only = remnant()
+    assert whole < 0.7 * seen_only  # measured 142 against 241 voxels (425 against 1979 at A = 128)

@@ -310,3 +310,34 @@ def test_hidden_adds_build_the_part_that_hangs_in_front_of_the_original(ball_on_
     # nothing is added away from the ball: every new voxel lies within 2.5 voxels of it
     new = hidden.occupancy & ~s["field_o"].occupancy
     assert (ndimage.distance_transform_edt(~ball)[new] <= 2.5).all()
+
+
+def test_new_matter_may_take_the_place_of_what_goes_away():
+    """A box head replaced by a wider sphere: told the box goes, the hull holds the sphere up to and behind
+    the box's old surface; not told, a gap as deep as the depth tolerance stays around the box."""
+    from preditor3d.lift import lift_region
+
+    body = trimesh.creation.box(extents=(0.5, 0.4, 0.3))
+    body.apply_translation([0.0, -0.3, 0.0])
+    head = trimesh.creation.box(extents=(0.26, 0.26, 0.26))
+    head.apply_translation([0.0, 0.05, 0.0])
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.2)
+    ball.apply_translation([0.0, 0.1, 0.0])
+    body = Part("body", coloured(body, (200, 180, 60)))
+    original = asset_from_parts([body, Part("head", coloured(head, (60, 200, 90)))])
+    edited = asset_from_parts([body, Part("ball", coloured(ball, (20, 20, 20)))], frame=original.frame)
+    rig = four_view_rig(original.radius, 128)
+    views_o, views_e = render(original, rig), render(edited, rig)
+    head_px = np.isin(views_o.face_id, np.flatnonzero(original.face_part == 1))
+    ball_px = np.isin(views_e.face_id, np.flatnonzero(edited.face_part == 1))
+    masks = ndimage.binary_dilation(head_px | ball_px, np.ones((1, 3, 3), bool), iterations=3)
+    spec = GridSpec.unit(64)
+    field_o, truth = from_mesh(original, spec), from_mesh(edited, spec).sdf < 0
+    removed = lift_region(field_o, head_px, rig, depth=views_o.depth)
+    new = truth & ~(field_o.sdf < 0)  # the ball outside the old box
+    args = (views_e, views_o, field_o, masks)
+    told = CarveReconstructor(hidden_adds=True).reconstruct(*args, removed=removed).sdf < 0
+    blind = CarveReconstructor(hidden_adds=True, in_front_of_kept=False).reconstruct(*args, removed=removed).sdf < 0
+    assert new.sum() > 2000
+    assert (new & ~told).sum() < 0.5 * (new & ~blind).sum()
+    assert not (told & ~blind & ~ndimage.binary_dilation(truth | (field_o.sdf < 0), iterations=3)).any()

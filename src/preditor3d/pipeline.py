@@ -19,7 +19,8 @@ from .cameras import four_view_rig
 from .edit2d import Editor
 from .extract import assemble
 from .fields.cache import cached_field
-from .lift import lift, lift_region
+from .lift import grow_regions, lift, lift_region
+from .lift.pieces import MeshPieces, with_pieces
 from .lift.colour import lift_colour
 from .config import DEFAULT_RESOLUTION, EditConfig  # noqa: F401 - re-exported
 from .merge import merge
@@ -102,14 +103,17 @@ def run_edit(asset: Asset, user_masks: np.ndarray, editor: Editor, detector: Reg
             field_i = cached_field(asset, spec, use_cache=config.cache)
         # 5. The edited object's field, Field_e, told what goes away (M_i lifted on Field_i)
         with clock("reconstruct"):
+            pieces = MeshPieces.of(asset, views_i) if regions.original.any() or regions.edited.any() else None
             went = lift_region(field_i, regions.original, views_i.rig, depth=views_i.depth)
-            field_e = reconstructor.reconstruct(views_e, views_i, field_i, masks, removed=went)
+            # ...and the hidden rest of the mesh pieces that go away (the far side of a replaced wheel)
+            told = with_pieces(went, pieces, grow_regions(regions.original), gone_from=views_e.silhouette)
+            field_e = reconstructor.reconstruct(views_e, views_i, field_i, masks, removed=told)
         # 6. Lift the 2D regions to 3D masks M_i (on Field_i) and M_e (on Field_e)
         with clock("lift"):
             if config.lift == "colour":  # the paper's: regions painted, reconstructed, read back by colour
                 m_i, m_e = lift_colour(field_i, field_e, regions, views_i, views_e, reconstructor, masks)
             else:
-                m_i, m_e = lift(field_i, field_e, regions, views_i.rig, depth=views_i.depth, m_i=went)
+                m_i, m_e = lift(field_i, field_e, regions, views_i.rig, depth=views_i.depth, m_i=went, pieces=pieces)
             if region is not None:
                 m_i, m_e = region.clip_masks(m_i, m_e)
         # 7. Merge (Alg. 1): of the decoded fields, or of GTR's feature grids (V_i from the original views)

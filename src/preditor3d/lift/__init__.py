@@ -18,6 +18,7 @@ from scipy import ndimage
 
 from ..cameras import Rig
 from ..types import Field, Mask3D, Regions2D
+from .pieces import MeshPieces, with_pieces
 from ..voxels import (block_sides, depth_voxel, edited_box, field_depth, footprint_max, footprint_min,
                       hull_candidates, project_voxels, visibility, within_band)
 
@@ -29,15 +30,21 @@ GROW_PX = 1
 
 
 def lift(field_i: Field, field_e: Field, regions: Regions2D, rig: Rig, depth: np.ndarray | None = None,
-         tol_voxels: float = VISIBILITY_TOL_VOXELS, m_i: Mask3D | None = None) -> tuple[Mask3D, Mask3D]:
+         tol_voxels: float = VISIBILITY_TOL_VOXELS, m_i: Mask3D | None = None,
+         pieces: MeshPieces | None = None) -> tuple[Mask3D, Mask3D]:
     """M_i (what went away, on ``field_i``) and M_e (what came, on ``field_e``) from the 2D ``regions``.
     ``depth`` (N,H,W) is the original's depth per view (the renderer's, exact); the edited field's depth
     is computed from it unless the reconstruction changed nothing (``field_e is field_i``). ``m_i``: the
-    original's region already lifted (:func:`lift_region`, as the pipeline does before reconstructing)."""
+    original's region already lifted by visibility (:func:`lift_region`, as the pipeline does before
+    reconstructing). ``pieces``: the original mesh's pieces (:class:`~.pieces.MeshPieces`); a piece that a
+    region covers joins its mask whole, hidden side included: the hidden half of a replaced wheel goes with
+    it, and a recoloured wheel is refilled whole from Field_e."""
     if m_i is None:
         m_i = lift_region(field_i, regions.original, rig, depth=depth, tol_voxels=tol_voxels)
+    m_i = with_pieces(m_i, pieces, grow_regions(np.asarray(regions.original, dtype=bool)))
     m_e = lift_region(field_e, regions.edited, rig, depth=depth if field_e is field_i else None,
                       tol_voxels=tol_voxels)
+    m_e = with_pieces(m_e, pieces, grow_regions(np.asarray(regions.edited, dtype=bool)))
     return lift_geometry_change(field_i, field_e, regions.original, regions.edited, rig, m_i, m_e)
 
 
@@ -52,7 +59,7 @@ def lift_region(field: Field, regions: np.ndarray, rig: Rig, depth: np.ndarray |
     out = np.zeros(spec.shape, dtype=bool)
     if not regions.any():
         return Mask3D(spec, out)
-    regions = _grow(regions)
+    regions = grow_regions(regions)
     if depth is None:
         depth = field_depth(field, rig)
     tol = tol_voxels * depth_voxel(spec)
@@ -117,8 +124,8 @@ class _HiddenBlocks:
             view[taken[:, 0], :, taken[:, 1], :, taken[:, 2], :] = True
 
 
-def _grow(regions: np.ndarray, px: int = GROW_PX) -> np.ndarray:
-    """Grow each view's mask by ``px`` pixels (8-neighbourhood), never across views."""
+def grow_regions(regions: np.ndarray, px: int = GROW_PX) -> np.ndarray:
+    """Grow each view's mask by ``px`` pixels (8-neighbourhood), never across views (as lifting does)."""
     if px <= 0:
         return regions
     return ndimage.binary_dilation(regions, structure=np.ones((1, 3, 3), bool), iterations=px)
@@ -149,7 +156,7 @@ def lift_geometry_change(field_i: Field, field_e: Field, regions_i: np.ndarray, 
         data = mask.data
         if len(flat) and regions.any():
             proj = project_voxels(spec, flat, rig)
-            covered = proj.lookup(_grow(np.asarray(regions, bool)), fill=False).any(axis=0)
+            covered = proj.lookup(grow_regions(np.asarray(regions, bool)), fill=False).any(axis=0)
             if covered.any():
                 data = data.copy()
                 data.ravel()[flat[covered]] = True

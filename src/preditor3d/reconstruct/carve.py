@@ -10,7 +10,8 @@ occupancy as the prior:
 2. a voxel in front of the original surface in a view whose pixel did not change is empty (the ray
    still sees what it saw before, so nothing new stands in front of it);
 3. an originally empty voxel becomes solid when every edited view covers it, rule 2 never empties it,
-   some view sees it, in front of the original surface, at a changed pixel, and some view shows it
+   some view sees it, in front of the original surface (of what stays of it, when told the part that
+   goes away), at a changed pixel, and some view shows it
    on new silhouette (pixels the edited object covers and the original did not) — new content; a
    recolour, which changes pixels but no silhouette, adds nothing. With ``hidden_adds`` (``fit``'s
    hull) new voxels that two views see in front of the original at changed pixels are added too when
@@ -33,7 +34,8 @@ from scipy import ndimage
 from .._parallel import threads
 from ..types import Field, GridSpec, Mask3D, PatchedField, UserMasks, Views, owned
 from ..voxels import (Projection, block_sides, depth_voxel, field_depth, footprint_max, footprint_min,
-                      hull_candidates, hull_test, mark_edited, project, project_voxels, visibility)
+                      hull_candidates, hull_test, mark_edited, project, project_voxels, rig_key, visibility)
+from ..fields.grid import bounding_box
 from .color import ColorConfig, paint_surface
 
 
@@ -61,6 +63,12 @@ class CarveReconstructor:
     at changed pixels) when they join, face to face, new matter that shows on new silhouette: the lower
     half of a new head hanging in front of the body. Off, the visual hull's classic rule: new matter
     must show on new silhouette somewhere."""
+    in_front_of_kept: bool = True
+    """With ``removed``: rule 3's "in front" is in front of what stays (the original less the part that
+    goes away), so new matter may take the old part's place, up to its old surface and behind it (a black
+    sphere replacing a box head: measured 7.9 → 3.5 ×10⁻³ Chamfer with ``fit``; before, a ring two voxels
+    wide around the old surface and the space the box hid stayed empty). Where no view sees under an
+    overhang, the hull's skirt then reaches down to what stays (a cone's brim replacing a head)."""
     hidden_views: int = 2
     """With ``hidden_adds``: how many views must see such a voxel in front of the original at a changed
     pixel (one view alone cannot tell new matter from a recolour of what lies behind)."""
@@ -88,7 +96,12 @@ class CarveReconstructor:
         changed_px = (np.abs(edited.rgb - original_views.rgb).max(axis=-1) > self.color_threshold) | (
             edited.silhouette != original_views.silhouette)
         grown_px = edited.silhouette & ~original_views.silhouette  # new silhouette
-        inert = inert_test(original, edited.silhouette, changed_px, grown_px, depth_o, tol, self.hidden_adds)
+        # New matter may stand where the part that goes away was: it is "in front" of what stays.
+        going = (removed is not None and self.in_front_of_kept and (self.hidden_adds or grown_px.any())
+                 and removed.data.any())  # (without new silhouette, rule 3 adds nothing but hidden adds)
+        depth_k = kept_depth(original, removed, rig) if going else depth_o
+        inert = inert_test(original, edited.silhouette, changed_px, grown_px, depth_o, tol, self.hidden_adds,
+                           depth_kept=depth_k)
         cand, proj = touch_region(edited, original_views, original, masks, depth_o, tol, block_test=inert)
         if len(cand) == 0:
             return original
@@ -100,7 +113,10 @@ class CarveReconstructor:
         in_front = proj.inside & (proj.depth < d_o - tol)
         empty_bg = (proj.inside & ~cover).any(axis=0)  # rule 1
         empty_ray = (in_front & ~changed).any(axis=0)  # rule 2
-        seen_new = (in_front & changed).sum(axis=0)  # views that see it in front at a changed pixel
+        # (where the part goes away: in front of what stays, also where the old part hid it)
+        in_front_k = in_front if depth_k is depth_o else (
+            proj.inside & (proj.depth < proj.lookup(depth_k, fill=np.inf) - tol))
+        seen_new = (in_front_k & changed).sum(axis=0)  # views that see it in front at a changed pixel
         new_seen = seen_new > 0  # rule 3's evidence
         # ...and new content must show as new silhouette in some view: a changed colour inside the
         # original silhouette everywhere is a recolour, not matter in front (else concavities would fill).
@@ -133,6 +149,7 @@ class CarveReconstructor:
                                    depth_o, tol)]
             cand = np.insert(cand, np.searchsorted(cand, extra), extra)  # sorted, disjoint
         result = PatchedField(original, box, sdf, owned(original.color_in(box)))
+        result.cache["touch"] = cand  # T (less its inert blocks) for a caller that paints it itself (fit)
         if self.paint == "views":
             paint_surface(result, original, edited, cand, self.color, changed=zone, original_views=original_views)
         elif self.paint == "best-view":
@@ -235,6 +252,21 @@ class CarveReconstructor:
             patch[at(unseen)] = patch[at(src[nn])]
 
 
+def kept_depth(original: Field, removed: Mask3D, rig) -> np.ndarray:
+    """(N,H,W) depth of what stays of the original, the ``removed`` voxels (not none) emptied; kept on the
+    original per mask and rig, so carve and fit share it."""
+    key = ("kept_depth", rig_key(rig))
+    hit = original.cache.get(key)
+    if hit is not None and hit[0] is removed.data:
+        return hit[1]
+    box = bounding_box(removed.data)
+    sdf = owned(original.sdf_in(box))
+    sdf[removed.data[box]] = original.trunc
+    depth = field_depth(PatchedField(original, box, sdf, owned(original.color_in(box))), rig)
+    original.cache[key] = (removed.data, depth)
+    return depth
+
+
 def _joined(spec: GridSpec, cand: np.ndarray, pool: np.ndarray, seeds: np.ndarray) -> np.ndarray:
     """Bool per voxel of ``cand`` (flat indices): in ``pool`` and 6-connected within it to a ``seeds`` voxel."""
     if not seeds.any() or (seeds == pool).all():
@@ -289,7 +321,7 @@ def in_touch(spec: GridSpec, rig, flat: np.ndarray, masks: np.ndarray, silhouett
 
 
 def inert_test(original: Field, silhouette_e: np.ndarray, changed_px: np.ndarray, grown_px: np.ndarray,
-               depth_o: np.ndarray, tol: float, hidden_adds: bool = False):
+               depth_o: np.ndarray, tol: float, hidden_adds: bool = False, depth_kept: np.ndarray | None = None):
     """A ``block_test`` for :func:`~preditor3d.voxels.hull_candidates` that keeps the blocks a carving rule
     or the recolouring may change and drops the inert ones.
 
@@ -312,6 +344,9 @@ def inert_test(original: Field, silhouette_e: np.ndarray, changed_px: np.ndarray
         on = blocks.inside
         never_front = ~on | (z_min >= d_max - tol)
         solid_inert = (~on | (cover_all & (changed_all | never_front))).all(axis=0)
+        if depth_kept is not None and depth_kept is not depth_o:  # rule 3 measures against what stays
+            d_max = blocks.lookup(footprint_max(depth_kept, rad_px, cval=-np.inf), fill=-np.inf)
+            never_front = ~on | (z_min >= d_max - tol)
         empty_inert = (~on | ~changed_any | never_front).all(axis=0)
         if not hidden_adds:
             empty_inert |= ~(on & grown_any).any(axis=0)

@@ -29,8 +29,11 @@ still those of the edited views:
    silhouette needs a corner or an edge. A new voxel that no view can show (hidden behind the original in
    every view that would see it) has no evidence and goes too. Voxels the original holds are kept,
    except those of the part that goes away (``removed``: M_i, which the pipeline lifts before
-   reconstructing): they are shaped like new ones and judged against the depth of what stays, so a
-   cone that replaces a wider box head is a cone, not the box's corners. Nothing grows outside H.
+   reconstructing, with the hidden rest of the mesh pieces the edit takes away: the far side of a
+   replaced wheel): they are shaped like new ones and judged against the depth of what stays, so a
+   cone that replaces a wider box head is a cone, not the box's corners. The hull H itself is told
+   ``removed`` too: new matter may stand where the old part was, also where the old part hid it (a
+   sphere replacing a box head). Nothing grows outside H.
 4. The signed distance is re-computed from the new occupancy near the changed voxels (distance
    transforms, Gaussian-smoothed); colour comes from :func:`.color.paint_surface` (visibility against
    the reconstructed field, view-angle weights, no spill).
@@ -63,7 +66,7 @@ from ..voxels import (
     mark_edited,
     project,
 )
-from .carve import CarveReconstructor, touch_region
+from .carve import CarveReconstructor, kept_depth, touch_region
 from .color import ColorConfig, paint_surface
 
 Box = tuple[slice, slice, slice]
@@ -112,7 +115,7 @@ class FitReconstructor:
         far as its silhouettes need (a cone replacing a wider box head is a cone, not the box's corners)."""
         if removed is not None and removed.spec != original.spec:
             raise ValueError("removed must be on the original field's grid (GridSpec)")
-        hull = self.carve.reconstruct(edited, original_views, original, user_masks)
+        hull = self.carve.reconstruct(edited, original_views, original, user_masks, removed=removed)
         if hull is original:
             return original
         box = edited_box(hull, original)
@@ -122,7 +125,9 @@ class FitReconstructor:
         rig = original_views.rig
         depth_o = original_views.depth if original_views.depth is not None else field_depth(original, rig)
         masks = np.asarray(user_masks, dtype=bool)
-        cand, _ = touch_region(edited, original_views, original, masks, depth_o, self.tol_voxels * h)
+        cand = hull.cache.get("touch")  # the hull's touch region T, where colour may change
+        if cand is None:
+            cand, _ = touch_region(edited, original_views, original, masks, depth_o, self.tol_voxels * h)
 
         occ_h = hull.sdf_in(box) < 0
         occ_o = original.sdf_in(box) < 0
@@ -132,7 +137,7 @@ class FitReconstructor:
             going = occ_h & occ_o & removed.data[box]
             if going.any() and new.any():  # the old part's voxels are free; what stays is seen past them
                 new = new | going
-                depth_kept = field_depth(_without(original, removed.data), rig)
+                depth_kept = kept_depth(original, removed, rig)
         occ = occ_h.copy()
         if new.any():
             occ = self._largest_balls(hull, original, edited, original_views, depth_kept, box, new)
@@ -173,7 +178,7 @@ class FitReconstructor:
         # hull's phantom next to it (the skirt that every view sees hidden behind the new part).
         solid = occ_w & rem_w if self.own_balls else occ_w
         occ_w &= self._keep(self._radius(solid, r_cap), occ_w, rem_w, wbox, edited, original_views, depth_kept,
-                            spec, h)
+                            original)
         out = hull.sdf_in(box) < 0
         out[in_box] = occ_w[in_w]
         return out
@@ -200,8 +205,9 @@ class FitReconstructor:
         return out if self.prior == "discs" else np.minimum(out, slice_ellipses(solid, (labels, n)))
 
     def _keep(self, rho: np.ndarray, occ_w: np.ndarray, removable: np.ndarray, wbox: Box, edited: Views,
-              original_views: Views, depth_fixed: np.ndarray, spec: GridSpec, h: float) -> np.ndarray:
+              original_views: Views, depth_fixed: np.ndarray, original: Field) -> np.ndarray:
         """Bool over ``wbox``: False on the removable voxels whose ρ is below their threshold τ."""
+        spec, h = original.spec, original.spec.voxel_size
         rig = edited.rig
         n, (ht, wd) = len(rig), rig.size
         cand = np.flatnonzero(removable & occ_w)

@@ -1,0 +1,106 @@
+"""Mesh pieces taken whole by the lifted masks: welding, the share rule, the hidden side, buried feet."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from preditor3d.asset import Part, asset_from_parts
+from preditor3d.cameras import four_view_rig
+from preditor3d.fields import from_mesh
+from preditor3d.lift import lift, lift_region
+from preditor3d.lift.pieces import MeshPieces, face_pieces, with_pieces
+from preditor3d.render import render
+from preditor3d.types import GridSpec, Mask3D, Regions2D, Views
+from preditor3d.voxels import project, visibility
+
+from conftest import coloured
+
+
+def _box(extents, centre, rgb) -> trimesh.Trimesh:
+    box = trimesh.creation.box(extents=extents)
+    box.apply_translation(centre)
+    return coloured(box, rgb)
+
+
+@pytest.fixture(scope="module")
+def wheel_scene():
+    """A body box with a wheel box on its +x side whose inner 0.02 is sunk into the body: the wheel's
+    core is hidden in every view, and the view from −x sees only the body there."""
+    body = _box((0.6, 0.4, 0.6), (0.0, 0.0, 0.0), (60, 160, 90))
+    wheel = _box((0.16, 0.3, 0.3), (0.36, -0.02, 0.0), (30, 30, 30))
+    asset = asset_from_parts([Part("body", body), Part("wheel", wheel)])
+    rig = four_view_rig(asset.radius, 128)
+    views = render(asset, rig)
+    spec = GridSpec.unit(64)
+    field = from_mesh(asset, spec)
+    wheel_px = np.isin(views.face_id, np.flatnonzero(asset.face_part == 1))
+    # the wheel's own voxels (in the asset's unit frame), less what is sunk into the body
+    c = spec.flat_centers(np.arange(spec.resolution**3)).reshape(spec.shape + (3,))
+    wv = asset.vertices[asset.faces[asset.face_part == 1]].reshape(-1, 3)
+    bv = asset.vertices[asset.faces[asset.face_part == 0]].reshape(-1, 3)
+    in_wheel = np.all((c > wv.min(axis=0)) & (c < wv.max(axis=0)), axis=-1)
+    in_body = np.all((c > bv.min(axis=0)) & (c < bv.max(axis=0)), axis=-1)
+    return asset, rig, views, spec, field, wheel_px, in_wheel, in_body
+
+
+def test_corners_at_one_position_join_their_faces():
+    """Vertices split at a UV seam (same position, two indices) still make one piece; apart, two."""
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0],  # a quad, seam split
+                  [5, 5, 5], [6, 5, 5], [5, 6, 5]], dtype=np.float64)
+    f = np.array([[0, 1, 2], [3, 5, 4], [6, 7, 8]])
+    labels, count = face_pieces(v, f)
+    assert count == 2 and labels[0] == labels[1] != labels[2]
+
+
+def test_a_covered_piece_is_taken_whole_hidden_core_included(wheel_scene):
+    asset, rig, views, spec, field, wheel_px, in_wheel, in_body = wheel_scene
+    core = in_wheel & ~in_body
+    core_idx = np.flatnonzero(core)
+    vis, _ = visibility(project(spec.flat_centers(core_idx), rig), views.depth, 2 * spec.voxel_size)
+    hidden = core.copy()
+    hidden.ravel()[core_idx[vis.any(axis=0)]] = False
+    assert hidden.sum() > 20  # the wheel's core: seen by no view
+    plain = lift_region(field, wheel_px, rig, depth=views.depth)
+    assert plain.data[hidden].mean() < 0.5  # the view from −x sees the body there: visibility alone drops it
+    pieces = MeshPieces.of(asset, views)
+    whole = with_pieces(plain, pieces, wheel_px)
+    assert whole.data[core].all()  # the wheel whole, seen or not
+    assert not (plain.data & ~whole.data).any()  # only added to
+    # the body stays: the piece adds none of its voxels, not even those of the wheel's foot sunk into it
+    assert (in_body & in_wheel).sum() > 20
+    assert not (whole.data & ~plain.data & in_body).any()
+
+
+def test_a_piece_covered_in_part_is_left_to_visibility(wheel_scene):
+    asset, rig, views, spec, field, wheel_px, in_wheel, in_body = wheel_scene
+    pieces = MeshPieces.of(asset, views)
+    half = wheel_px.copy()
+    half[1] = False  # the side view sees most of the wheel: without it the region holds well under 90 %
+    assert len(pieces.taken(wheel_px)) == 1 and len(pieces.taken(half)) == 0
+    m = lift_region(field, half, rig, depth=views.depth)
+    assert with_pieces(m, pieces, half) is m
+    body_px = np.isin(views.face_id, np.flatnonzero(asset.face_part == 0))
+    assert pieces.taken(body_px & (np.arange(128)[None, None, :] < 64)).size == 0  # half the body: not whole
+
+
+def test_no_face_ids_or_no_region_adds_nothing(wheel_scene):
+    asset, rig, views, spec, field, wheel_px, _, _ = wheel_scene
+    bare = Views(rgb=views.rgb, alpha=views.alpha, rig=rig)
+    assert MeshPieces.of(asset, bare) is None
+    m = lift_region(field, wheel_px, rig, depth=views.depth)
+    assert with_pieces(m, None, wheel_px) is m
+    empty = Mask3D(spec, np.zeros(spec.shape, bool))
+    assert with_pieces(empty, MeshPieces.of(asset, views), np.zeros_like(wheel_px)) is empty
+    with pytest.raises(ValueError, match="regions must be"):
+        MeshPieces.of(asset, views).taken(wheel_px[:2])
+
+
+def test_lift_takes_pieces_for_both_masks(wheel_scene):
+    """A recolour of the whole wheel: M_i and M_e both hold it whole, so the merge refills what it empties."""
+    asset, rig, views, spec, field, wheel_px, in_wheel, in_body = wheel_scene
+    pieces = MeshPieces.of(asset, views)
+    m_i, m_e = lift(field, field, Regions2D(wheel_px, wheel_px), rig, depth=views.depth, pieces=pieces)
+    assert m_i.data[in_wheel & ~in_body].all() and m_e.data[in_wheel & ~in_body].all()
+    assert np.array_equal(m_i.data, m_e.data)
