@@ -104,3 +104,23 @@ def test_lift_takes_pieces_for_both_masks(wheel_scene):
     m_i, m_e = lift(field, field, Regions2D(wheel_px, wheel_px), rig, depth=views.depth, pieces=pieces)
     assert m_i.data[in_wheel & ~in_body].all() and m_e.data[in_wheel & ~in_body].all()
     assert np.array_equal(m_i.data, m_e.data)
+
+
+def test_what_the_new_field_holds_in_a_taken_piece_is_the_new_parts(wheel_scene):
+    """The wheel replaced by something that shows only in the side view and is solid where the wheel was
+    (here Field_e keeps the wheel's shape): M_i takes the wheel whole, and M_e the part of it that Field_e
+    holds under the "came" region, so the merge does not empty the new part's hidden back."""
+    from preditor3d.types import Field
+
+    asset, rig, views, spec, field, wheel_px, in_wheel, in_body = wheel_scene
+    pieces = MeshPieces.of(asset, views)
+    came = np.zeros_like(wheel_px)
+    came[1] = wheel_px[1]  # seen from the side only: the piece is not covered whole by the came region
+    assert len(pieces.taken(came)) == 0
+    field_e = Field(spec=spec, sdf=field.sdf.copy(), color=field.color, trunc=field.trunc)
+    m_i, m_e = lift(field, field_e, Regions2D(wheel_px, came), rig, depth=views.depth, pieces=pieces)
+    core = in_wheel & ~in_body
+    assert m_i.data[core].all()
+    seen = lift_region(field, wheel_px, rig, depth=views.depth).data
+    hidden_core = core & ~seen & (field.sdf < 0)
+    assert hidden_core.sum() > 20 and m_e.data[hidden_core].all()

@@ -18,7 +18,7 @@ from scipy import ndimage
 
 from ..cameras import Rig
 from ..types import Field, Mask3D, Regions2D
-from .pieces import MeshPieces, with_pieces
+from .pieces import MeshPieces
 from ..voxels import (block_sides, depth_voxel, edited_box, field_depth, footprint_max, footprint_min,
                       hull_candidates, project_voxels, visibility, within_band)
 
@@ -41,10 +41,28 @@ def lift(field_i: Field, field_e: Field, regions: Regions2D, rig: Rig, depth: np
     it, and a recoloured wheel is refilled whole from Field_e."""
     if m_i is None:
         m_i = lift_region(field_i, regions.original, rig, depth=depth, tol_voxels=tol_voxels)
-    m_i = with_pieces(m_i, pieces, grow_regions(np.asarray(regions.original, dtype=bool)))
     m_e = lift_region(field_e, regions.edited, rig, depth=depth if field_e is field_i else None,
                       tol_voxels=tol_voxels)
-    m_e = with_pieces(m_e, pieces, grow_regions(np.asarray(regions.edited, dtype=bool)))
+    went = grow_regions(np.asarray(regions.original, dtype=bool))
+    taken = pieces.taken(went) if pieces is not None and went.any() else np.zeros(0, np.int64)
+    if len(taken):
+        came = grow_regions(np.asarray(regions.edited, dtype=bool))
+        whole = pieces.voxels(taken, field_i.spec)
+        added = whole & ~m_i.data
+        m_i = Mask3D(m_i.spec, m_i.data | whole)
+        # A piece the came region covers too (recoloured, or held by what replaces it) is M_e's whole; of
+        # the others, the hidden rest that Field_e holds under the came region is the new part's (a cone's
+        # back in the old wheel's place): M_e takes both from Field_e, so the merge does not empty them.
+        both = np.intersect1d(taken, pieces.taken(came)) if came.any() else np.zeros(0, np.int64)
+        data = m_e.data | (whole if len(both) == len(taken) else pieces.voxels(both, field_i.spec)) \
+            if len(both) else m_e.data.copy()
+        if field_e is not field_i and came.any():
+            flat = np.flatnonzero(added & ~data)
+            flat = flat[field_e.sdf_at(flat) < 0]
+            if len(flat):
+                covered = project_voxels(field_i.spec, flat, rig).lookup(came, fill=False).any(axis=0)
+                data.ravel()[flat[covered]] = True
+        m_e = Mask3D(m_e.spec, data)
     return lift_geometry_change(field_i, field_e, regions.original, regions.edited, rig, m_i, m_e)
 
 
