@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
+from conftest import coloured
 
 from preditor3d.asset import Part, asset_from_parts
 from preditor3d.cameras import four_view_rig
@@ -14,8 +15,6 @@ from preditor3d.lift.pieces import MeshPieces, face_pieces, with_pieces
 from preditor3d.render import render
 from preditor3d.types import GridSpec, Mask3D, Regions2D, Views
 from preditor3d.voxels import project, visibility
-
-from conftest import coloured
 
 
 def _box(extents, centre, rgb) -> trimesh.Trimesh:
@@ -74,7 +73,7 @@ def test_a_covered_piece_is_taken_whole_hidden_core_included(wheel_scene):
 
 
 def test_a_piece_covered_in_part_is_left_to_visibility(wheel_scene):
-    asset, rig, views, spec, field, wheel_px, in_wheel, in_body = wheel_scene
+    asset, rig, views, _, field, wheel_px, _, _ = wheel_scene
     pieces = MeshPieces.of(asset, views)
     half = wheel_px.copy()
     half[1] = False  # the side view sees most of the wheel: without it the region holds well under 90 %
@@ -99,7 +98,7 @@ def test_no_face_ids_or_no_region_adds_nothing(wheel_scene):
 
 def test_lift_takes_pieces_for_both_masks(wheel_scene):
     """A recolour of the whole wheel: M_i and M_e both hold it whole, so the merge refills what it empties."""
-    asset, rig, views, spec, field, wheel_px, in_wheel, in_body = wheel_scene
+    asset, rig, views, _, field, wheel_px, in_wheel, in_body = wheel_scene
     pieces = MeshPieces.of(asset, views)
     m_i, m_e = lift(field, field, Regions2D(wheel_px, wheel_px), rig, depth=views.depth, pieces=pieces)
     assert m_i.data[in_wheel & ~in_body].all() and m_e.data[in_wheel & ~in_body].all()

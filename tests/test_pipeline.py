@@ -220,7 +220,7 @@ def test_a_replaced_wheel_goes_whole(tmp_path, monkeypatch):
     own (triangles joined by corners) that the region covers: M_i holds all of it, the reconstruction is
     told it goes (its pixels show background now), and what is left of it is what fit keeps for the
     cone's silhouettes."""
-    import preditor3d.pipeline as pipeline
+    from preditor3d import pipeline
     from preditor3d.evaluate.runner import RECON_EXTRACT, references
     from preditor3d.fields import from_mesh
     from preditor3d.gtedit import load_case, make_case, region_mask

@@ -18,9 +18,19 @@ from scipy import ndimage
 
 from ..cameras import Rig
 from ..types import Field, Mask3D, Regions2D
+from ..voxels import (
+    block_sides,
+    depth_voxel,
+    edited_box,
+    field_depth,
+    footprint_max,
+    footprint_min,
+    hull_candidates,
+    project_voxels,
+    visibility,
+    within_band,
+)
 from .pieces import MeshPieces
-from ..voxels import (block_sides, depth_voxel, edited_box, field_depth, footprint_max, footprint_min,
-                      hull_candidates, project_voxels, visibility, within_band)
 
 #: Depth tolerance for "this view sees this voxel", in voxels.
 VISIBILITY_TOL_VOXELS = 2.0

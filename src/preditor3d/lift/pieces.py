@@ -9,20 +9,21 @@ head in three views).
 
 Meshes are made of pieces, sets of triangles joined by shared corners (a wheel, an eye, an antenna): a
 piece of which nearly all that the views see lies in the region (:data:`PIECE_SHARE` of its pixels) is
-taken whole, its hidden voxels too: the voxels its surface crosses and those it encloses. A piece the
-region covers only in part (a head modelled with its body as one surface) is left to visibility lifting.
-Corners are joined by position, so vertices split at UV seams or normal creases still join their faces.
+taken whole, its hidden voxels too: the voxel centres it encloses (:func:`enclosed`, exact winding
+numbers along grid columns), less those inside a piece that stays. A piece the region covers only in
+part (a head modelled with its body as one surface) is left to visibility lifting. Corners are joined by
+position, so vertices split at UV seams or normal creases still join their faces.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import ndimage, sparse
+import trimesh
+from scipy import sparse
 
 from ..asset import Asset
-from ..fields.queries import lattice_samples
 from ..types import GridSpec, Mask3D, Views
 
 #: A piece is taken whole when at least this share of its pixels (over all views) lies in the region.
@@ -30,6 +31,8 @@ PIECE_SHARE = 0.9
 #: A taken piece goes away (for the reconstruction) when the edited views show background on this share
 #: of its pixels.
 GONE_SHARE = 0.05
+#: A column of :func:`enclosed` stops after this many crossings of the surface.
+MAX_CROSSINGS = 256
 
 
 @dataclass(frozen=True)
@@ -42,9 +45,10 @@ class MeshPieces:
     labels: np.ndarray
     count: int
     pixels: np.ndarray
+    _voxels: dict = field(default_factory=dict, repr=False, compare=False)
 
     @classmethod
-    def of(cls, asset: Asset, views: Views) -> "MeshPieces | None":
+    def of(cls, asset: Asset, views: Views) -> MeshPieces | None:
         """The pieces of ``asset`` as rendered in ``views`` (None when the views carry no face ids of it:
         images read from disk)."""
         if views.face_id is None or len(asset.faces) == 0 or int(np.max(views.face_id)) >= len(asset.faces):
@@ -75,46 +79,106 @@ class MeshPieces:
         return pieces[off[pieces] >= share * np.maximum(total[pieces], 1)]
 
     def voxels(self, pieces: np.ndarray, spec: GridSpec) -> np.ndarray:
-        """(A,A,A) bool: the voxels that the ``pieces``' surfaces cross or enclose, less those inside a piece
-        that stays (one seen and not among ``pieces``): an antenna's foot buried in the head goes, the head
-        around it stays whole."""
-        pieces = np.asarray(pieces, dtype=np.int64)
-        out, box = self._solid(pieces, spec)
-        if box is None:
-            return out
-        seen = np.zeros(self.count, dtype=bool)
-        seen[np.unique(self.pixels[self.pixels >= 0])] = True
-        seen[pieces] = False
-        lo, hi = np.array([sl.start for sl in box]), np.array([sl.stop for sl in box])
-        for p in np.flatnonzero(seen):  # the staying pieces whose box meets the taken voxels' box
-            v = self.vertices[np.unique(self.faces[self.labels == p])]
-            a = np.floor((v.min(axis=0) - spec.lo) / spec.voxel_size) - 1
-            b = np.floor((v.max(axis=0) - spec.lo) / spec.voxel_size) + 2
-            if np.all(a < hi) and np.all(b > lo):
-                stays, _ = self._solid(np.array([p]), spec)
-                out &= ~stays
+        """(A,A,A) bool: the voxels whose centres the ``pieces`` enclose, less those inside a piece that
+        stays (one seen and not among ``pieces``): an antenna's foot buried in the head goes, the head
+        around it stays whole. Kept per (pieces, grid): the pipeline asks twice."""
+        pieces = np.unique(np.asarray(pieces, dtype=np.int64))
+        key = (pieces.tobytes(), spec)
+        hit = self._voxels.get(key)
+        if hit is not None:
+            return hit
+        out = np.zeros(spec.shape, dtype=bool)
+        faces = self.faces[np.isin(self.labels, pieces)]
+        box = _voxel_box(self.vertices[faces.reshape(-1)], spec)
+        if box is not None:
+            inside = enclosed(self.vertices, faces, spec, box)
+            stays = np.zeros(self.count, dtype=bool)
+            stays[np.unique(self.pixels[self.pixels >= 0])] = True
+            stays[pieces] = False
+            near = self.faces[stays[self.labels]]
+            if len(near):  # only the staying faces whose pieces' boxes meet this box matter
+                lo, hi = _piece_boxes(self.vertices, self.faces, self.labels, self.count, spec)
+                meet = stays & np.all(lo < [sl.stop for sl in box], axis=1) & np.all(hi > [sl.start for sl in box], axis=1)
+                near = self.faces[meet[self.labels]]
+            if len(near):
+                inside &= ~enclosed(self.vertices, near, spec, box)
+            out[box] = inside
+        self._voxels[key] = out
         return out
 
-    def _solid(self, pieces: np.ndarray, spec: GridSpec) -> tuple[np.ndarray, tuple[slice, slice, slice] | None]:
-        """(A,A,A) bool of the voxels each piece's surface crosses or encloses, and their bounding box."""
-        out = np.zeros(spec.shape, dtype=bool)
-        h = spec.voxel_size
-        lo_all, hi_all = np.full(3, spec.resolution), np.zeros(3, dtype=np.int64)
-        for p in pieces:  # a few pieces, each in its own small box
-            pts, _ = lattice_samples(self.vertices, self.faces[self.labels == p], 0.25 * h)
-            ijk = np.floor((pts - spec.lo) / h).astype(np.int64)
-            ijk = ijk[np.all((ijk >= 0) & (ijk < spec.resolution), axis=1)]
-            if len(ijk) == 0:
-                continue
-            lo = np.maximum(ijk.min(axis=0) - 1, 0)
-            hi = np.minimum(ijk.max(axis=0) + 2, spec.resolution)
-            shell = np.zeros(tuple(hi - lo), dtype=bool)
-            shell[tuple((ijk - lo).T)] = True
-            out[tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))] |= ndimage.binary_fill_holes(shell)
-            lo_all, hi_all = np.minimum(lo_all, lo), np.maximum(hi_all, hi)
-        if np.any(lo_all >= hi_all):
-            return out, None
-        return out, tuple(slice(int(a), int(b)) for a, b in zip(lo_all, hi_all))
+
+def _voxel_box(points: np.ndarray, spec: GridSpec) -> tuple[slice, slice, slice] | None:
+    """The box of voxels whose centres may lie within the points' bounding box (None when off the grid)."""
+    if len(points) == 0:
+        return None
+    lo = np.maximum(np.floor((points.min(axis=0) - spec.lo) / spec.voxel_size - 0.5).astype(np.int64), 0)
+    hi = np.minimum(np.ceil((points.max(axis=0) - spec.lo) / spec.voxel_size - 0.5).astype(np.int64) + 1,
+                    spec.resolution)
+    if np.any(hi <= lo):
+        return None
+    return tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
+
+
+def _piece_boxes(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, count: int, spec: GridSpec
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(count,3) voxel-index bounds [lo, hi) of each piece's bounding box."""
+    corner = (vertices[faces] - spec.lo) / spec.voxel_size  # (F,3,3) in voxel units
+    lo = np.full((count, 3), np.inf)
+    hi = np.full((count, 3), -np.inf)
+    np.minimum.at(lo, labels, corner.min(axis=1))
+    np.maximum.at(hi, labels, corner.max(axis=1))
+    return np.floor(lo - 0.5), np.ceil(hi - 0.5) + 1
+
+
+def enclosed(vertices: np.ndarray, faces: np.ndarray, spec: GridSpec, box: tuple[slice, slice, slice]) -> np.ndarray:
+    """Bool over ``box``: voxel centres that the surface ``faces`` encloses (winding number ≥ 1 along +z,
+    so overlapping closed pieces give their union). Each column of the box casts one ray upward from
+    below the surface, again from each hit until it leaves (Embree), and counts the faces it leaves
+    through (−1) and enters through (+1) below each centre."""
+    from ..render import cast, intersector  # the renderer is a leaf module
+
+    shape = tuple(sl.stop - sl.start for sl in box)
+    out = np.zeros(shape, dtype=bool)
+    if len(faces) == 0:
+        return out
+    used, local = np.unique(faces, return_inverse=True)
+    mesh = trimesh.Trimesh(vertices[used], local.reshape(-1, 3), process=False, validate=False)
+    engine = intersector(mesh)
+    h = spec.voxel_size
+    centre = [spec.lo + (np.arange(sl.start, sl.stop) + 0.5) * h for sl in box]
+    # a hair off the voxel centres, so that no column runs exactly along an edge of the surface
+    x, y = np.meshgrid(centre[0] + 1e-6 * h * np.pi, centre[1] + 1e-6 * h * np.e, indexing="ij")
+    z0 = float(mesh.vertices[:, 2].min()) - h
+    origins = np.stack([x.ravel(), y.ravel(), np.full(x.size, z0)], axis=1)
+    up = np.tile([0.0, 0.0, 1.0], (len(origins), 1))
+    normal_z = np.cross(mesh.vertices[mesh.faces[:, 1]] - mesh.vertices[mesh.faces[:, 0]],
+                        mesh.vertices[mesh.faces[:, 2]] - mesh.vertices[mesh.faces[:, 0]])[:, 2]
+    cols, zs, steps = [], [], []
+    alive = np.arange(len(origins))
+    for _ in range(MAX_CROSSINGS):
+        face, pts = cast(mesh, origins[alive], up[alive], engine)
+        ok = face >= 0
+        if not ok.any():
+            break
+        alive = alive[ok]
+        cols.append(alive)
+        zs.append(pts[ok, 2])
+        steps.append(-np.sign(normal_z[face[ok]]))  # entering (normal against the ray) counts +1
+        origins[alive, 2] = pts[ok, 2] + 1e-3 * h  # (past the face: coincident copies count once)
+    if not cols:
+        return out
+    col, z, step = np.concatenate(cols), np.concatenate(zs), np.concatenate(steps)
+    order = np.lexsort((z, col))
+    col, z, step = col[order], z[order], step[order]
+    winding = np.concatenate([[0.0], np.cumsum(step)])
+    first = np.searchsorted(col, np.arange(len(origins)))  # each column's first hit
+    # per (column, centre): the hits of that column below the centre
+    zc = centre[2]
+    key_hits = col * 4.0 + (z - z0) / (zc[-1] - z0 + 2 * h)  # column, then height in [0, 1)
+    key_vox = np.arange(len(origins))[:, None] * 4.0 + ((zc - z0) / (zc[-1] - z0 + 2 * h))[None, :]
+    below = np.searchsorted(key_hits, key_vox.ravel()).reshape(key_vox.shape)
+    inside = np.abs(winding[below] - winding[first][:, None]) >= 1  # (inward-facing surfaces count too)
+    return inside.reshape(shape)
 
 
 def face_pieces(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, int]:

@@ -159,7 +159,7 @@ class FitReconstructor:
                        depth_kept: np.ndarray, box: Box, removable: np.ndarray) -> np.ndarray:
         """The hull's occupancy over ``box`` without the ``removable`` voxels that no silhouette needs;
         ``depth_kept`` is the depth of what stays fixed (the original, less the part that goes away)."""
-        spec, h = original.spec, original.spec.voxel_size
+        spec = original.spec
         nbox = bounding_box(removable)
         ext = max(sl.stop - sl.start for sl in nbox)
         r_cap = float(min(self.max_radius_voxels, max(2.0, 0.5 * ext)))
@@ -314,14 +314,6 @@ def _levels(r_max: float) -> list[float]:
         out.append(r)
         r += 0.5 if r < 4 else max(0.5, round(r / 8 * 2) / 2)
     return out
-
-
-def _without(original: Field, removed: np.ndarray) -> Field:
-    """The original with the ``removed`` voxels (A³ bool) emptied: a patch over their box, no A³ copy."""
-    box = bounding_box(removed)
-    sdf = owned(original.sdf_in(box))
-    sdf[removed[box]] = original.trunc
-    return PatchedField(original, box, sdf, owned(original.color_in(box)))
 
 
 def _box_of(flat: np.ndarray, spec: GridSpec) -> Box:
