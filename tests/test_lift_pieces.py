@@ -123,3 +123,25 @@ def test_what_the_new_field_holds_in_a_taken_piece_is_the_new_parts(wheel_scene)
     seen = lift_region(field, wheel_px, rig, depth=views.depth).data
     hidden_core = core & ~seen & (field.sdf < 0)
     assert hidden_core.sum() > 20 and m_e.data[hidden_core].all()
+
+
+def test_enclosed_is_the_exact_inside_of_closed_surfaces():
+    """Winding numbers along columns: voxel centres inside a box, inside the union of two overlapping
+    boxes (not their XOR), and inside a box whose faces point inward."""
+    from preditor3d.lift.pieces import enclosed
+
+    spec = GridSpec.unit(32)
+    box = tuple(slice(0, 32) for _ in range(3))
+    c = spec.flat_centers(np.arange(32**3)).reshape(32, 32, 32, 3)
+    a = trimesh.creation.box(extents=(0.41, 0.31, 0.51))  # (no voxel centre on a face)
+    b = trimesh.creation.box(extents=(0.29, 0.49, 0.21))
+    b.apply_translation([0.1, 0.1, 0.05])
+    inside_a = np.all(np.abs(c) < [0.205, 0.155, 0.255], axis=-1)
+    inside_b = np.all(np.abs(c - [0.1, 0.1, 0.05]) < [0.145, 0.245, 0.105], axis=-1)
+    np.testing.assert_array_equal(enclosed(a.vertices, a.faces, spec, box), inside_a)
+    both = np.concatenate([a.faces, b.faces + len(a.vertices)])
+    np.testing.assert_array_equal(enclosed(np.concatenate([a.vertices, b.vertices]), both, spec, box),
+                                  inside_a | inside_b)
+    np.testing.assert_array_equal(enclosed(a.vertices, a.faces[:, ::-1], spec, box), inside_a)
+    sub = (slice(8, 20), slice(0, 32), slice(10, 30))  # a sub-box reads the same voxels
+    np.testing.assert_array_equal(enclosed(a.vertices, a.faces, spec, sub), inside_a[sub])
