@@ -224,3 +224,27 @@ def test_removed_must_be_on_the_grid(replaced_head):
     other = Mask3D(GridSpec.unit(32), np.zeros((32,) * 3, bool))
     with pytest.raises(ValueError, match="removed must be on the original field's grid"):
         FitReconstructor().reconstruct(s["views_e"], s["views_o"], s["field_o"], s["masks"], removed=other)
+
+
+def test_a_recolour_with_stray_new_matter_keeps_the_parts_shape(replaced_head):
+    """The box head recoloured, with a speck of new silhouette beside it (a 2D editor's collateral
+    damage): the few new voxels are no replacement, so the head is not reshaped like new matter."""
+    from preditor3d.types import Views
+
+    s = replaced_head
+    views_o = s["views_o"]
+    rgb, alpha = views_o.rgb.copy(), views_o.alpha.copy()
+    head = s["removed"].data
+    recolour = ndimage.binary_erosion(views_o.silhouette, iterations=1) & (views_o.rgb[..., 1] > 0.5)  # green head
+    rgb[recolour] = [0.2, 0.3, 0.9]
+    ys, xs = np.nonzero(recolour[1])
+    y, x = ys.min() + 2, xs.max() + 3  # just right of the head in view 1, on the background
+    rgb[1, y:y + 2, x:x + 2] = [0.2, 0.3, 0.9]
+    alpha[1, y:y + 2, x:x + 2] = 1.0
+    edited = Views(rgb=rgb, alpha=alpha, rig=views_o.rig)
+    args = (edited, views_o, s["field_o"], s["masks"])
+    kept = FitReconstructor().reconstruct(*args, removed=s["removed"]).sdf < 0
+    reshaped = FitReconstructor(reshape_min_change=0.0).reconstruct(*args, removed=s["removed"]).sdf < 0
+    box = s["field_o"].sdf < 0
+    lost_reshaped, lost_kept = (head & box & ~reshaped).sum(), (head & box & ~kept).sum()
+    assert lost_reshaped > 20 * max(lost_kept, 1)  # measured 4057 against 32 of the head's voxels

@@ -103,6 +103,11 @@ class FitReconstructor:
     reshape_removed: bool = True
     """Shape the hull's voxels of the part that goes away (``removed``) like new ones (True), or keep
     every voxel of the original that the hull keeps (False; as before ``removed`` was passed)."""
+    reshape_min_change: float = 0.02
+    """The part that goes away is reshaped only when the edit changes this share of the original's
+    silhouette pixels inside the user masks (gained or lost). A recoloured robot body with a speck of
+    collateral damage (24 new voxels) changes almost none; reshaping it took it from 0.52 to 4.4 ×10⁻³
+    Chamfer."""
     carve: CarveReconstructor = field(default_factory=_hull)
     """The hull it starts from (its colour is not used: the surface is painted afterwards)."""
     color: ColorConfig = field(default_factory=ColorConfig)
@@ -135,7 +140,9 @@ class FitReconstructor:
         depth_kept = depth_o
         if removed is not None and self.reshape_removed:
             going = occ_h & occ_o & removed.data[box]
-            if going.any() and new.any():  # the old part's voxels are free; what stays is seen past them
+            # the old part's voxels are free, what stays is seen past them: where the edit changes the shape
+            # (not a recolour with a speck of collateral damage, which would reshape the whole part)
+            if going.any() and new.any() and _silhouette_change(edited, original_views, masks) >= self.reshape_min_change:
                 new = new | going
                 depth_kept = kept_depth(original, removed, rig)
         occ = occ_h.copy()
@@ -314,6 +321,12 @@ def _levels(r_max: float) -> list[float]:
         out.append(r)
         r += 0.5 if r < 4 else max(0.5, round(r / 8 * 2) / 2)
     return out
+
+
+def _silhouette_change(edited: Views, original_views: Views, masks: np.ndarray) -> float:
+    """Pixels whose silhouette the edit changed inside the masks, as a share of the original's there."""
+    inside = original_views.silhouette & masks
+    return float(((edited.silhouette != original_views.silhouette) & masks).sum() / max(int(inside.sum()), 1))
 
 
 def _box_of(flat: np.ndarray, spec: GridSpec) -> Box:
