@@ -145,3 +145,17 @@ def test_enclosed_is_the_exact_inside_of_closed_surfaces():
     np.testing.assert_array_equal(enclosed(a.vertices, a.faces[:, ::-1], spec, box), inside_a)
     sub = (slice(8, 20), slice(0, 32), slice(10, 30))  # a sub-box reads the same voxels
     np.testing.assert_array_equal(enclosed(a.vertices, a.faces, spec, sub), inside_a[sub])
+
+
+def test_a_piece_is_gone_when_the_edit_shows_background_where_it_was(wheel_scene):
+    """The reconstruction is told a piece's hidden rest only when the edit takes it away: a recolour keeps
+    its silhouette; a replacement narrower than it shows background on its pixels."""
+    asset, rig, views, _, field, wheel_px, _, _ = wheel_scene
+    pieces = MeshPieces.of(asset, views)
+    taken = pieces.taken(wheel_px)
+    assert pieces.gone(taken, views.silhouette).size == 0
+    narrower = views.silhouette & ~(wheel_px & (np.arange(128)[None, :, None] < 64))  # its top half gone
+    np.testing.assert_array_equal(pieces.gone(taken, narrower), taken)
+    m = lift_region(field, wheel_px, rig, depth=views.depth)
+    assert with_pieces(m, pieces, wheel_px, gone_from=views.silhouette) is m
+    assert with_pieces(m, pieces, wheel_px, gone_from=narrower).count > m.count

@@ -64,8 +64,12 @@ def lift(field_i: Field, field_e: Field, regions: Regions2D, rig: Rig, depth: np
         # the others, the hidden rest that Field_e holds under the came region is the new part's (a cone's
         # back in the old wheel's place): M_e takes both from Field_e, so the merge does not empty them.
         both = np.intersect1d(taken, pieces.taken(came)) if came.any() else np.zeros(0, np.int64)
-        data = m_e.data | (whole if len(both) == len(taken) else pieces.voxels(both, field_i.spec)) \
-            if len(both) else m_e.data.copy()
+        if len(both) == 0:
+            data = m_e.data.copy()
+        elif len(both) == len(taken):
+            data = m_e.data | whole
+        else:
+            data = m_e.data | pieces.voxels(both, field_i.spec)
         if field_e is not field_i and came.any():
             flat = np.flatnonzero(added & ~data)
             flat = flat[field_e.sdf_at(flat) < 0]
