@@ -95,13 +95,12 @@ class MeshPieces:
             stays = np.zeros(self.count, dtype=bool)
             stays[np.unique(self.pixels[self.pixels >= 0])] = True
             stays[pieces] = False
-            near = self.faces[stays[self.labels]]
-            if len(near):  # only the staying faces whose pieces' boxes meet this box matter
+            if stays.any():  # only the staying faces whose pieces' boxes meet this box matter
                 lo, hi = _piece_boxes(self.vertices, self.faces, self.labels, self.count, spec)
                 meet = stays & np.all(lo < [sl.stop for sl in box], axis=1) & np.all(hi > [sl.start for sl in box], axis=1)
                 near = self.faces[meet[self.labels]]
-            if len(near):
-                inside &= ~enclosed(self.vertices, near, spec, box)
+                if len(near):
+                    inside &= ~enclosed(self.vertices, near, spec, box)
             out[box] = inside
         self._voxels[key] = out
         return out
@@ -121,12 +120,16 @@ def _voxel_box(points: np.ndarray, spec: GridSpec) -> tuple[slice, slice, slice]
 
 def _piece_boxes(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, count: int, spec: GridSpec
                  ) -> tuple[np.ndarray, np.ndarray]:
-    """(count,3) voxel-index bounds [lo, hi) of each piece's bounding box."""
-    corner = (vertices[faces] - spec.lo) / spec.voxel_size  # (F,3,3) in voxel units
+    """(count,3) voxel-index bounds [lo, hi) of each piece's bounding box (over its vertices: no (F,3,3)
+    corner array, which is 288 MB on 4 M faces)."""
+    piece = np.full(len(vertices), -1, dtype=np.int64)
+    piece[faces] = labels[:, None]  # a vertex belongs to the one piece of its faces
+    used = piece >= 0
+    coords = (vertices[used] - spec.lo) / spec.voxel_size
     lo = np.full((count, 3), np.inf)
     hi = np.full((count, 3), -np.inf)
-    np.minimum.at(lo, labels, corner.min(axis=1))
-    np.maximum.at(hi, labels, corner.max(axis=1))
+    np.minimum.at(lo, piece[used], coords)
+    np.maximum.at(hi, piece[used], coords)
     return np.floor(lo - 0.5), np.ceil(hi - 0.5) + 1
 
 
