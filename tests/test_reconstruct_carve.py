@@ -13,6 +13,7 @@ from preditor3d.asset import Part, asset_from_parts, linear_to_srgb
 from preditor3d.cameras import four_view_rig
 from preditor3d.fields import from_mesh
 from preditor3d.reconstruct import RECONSTRUCTORS, CarveReconstructor
+from preditor3d.reconstruct.carve import resample_sdf, zone_box_of
 from preditor3d.render import render
 from preditor3d.types import Field, GridSpec, Mask3D
 from preditor3d.voxels import hull_candidates, project, visibility
@@ -241,9 +242,9 @@ def test_redistancing_per_cluster_equals_one_box(scene):
     near = np.flatnonzero(np.abs(orig.sdf) < h)
     flip = np.sort(rng.choice(near, 12, replace=False))
     rec = CarveReconstructor()
-    box = rec._zone_box(spec, orig.trunc, flip)
+    box = zone_box_of(spec, orig.trunc, flip)
     patch = np.array(orig.sdf_in(box), copy=True)
-    _, zone = rec._resample_sdf(patch, box, orig, flip, box)
+    _, zone = resample_sdf(patch, box, orig, flip, box, smooth=rec.smooth)
     # the oracle: one distance transform over the whole box
     occ = orig.sdf[box] < 0
     idx = np.stack(np.unravel_index(flip, spec.shape), axis=1) - [sl.start for sl in box]

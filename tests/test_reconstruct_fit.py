@@ -15,7 +15,7 @@ from preditor3d.cameras import four_view_rig
 from preditor3d.fields import from_mesh
 from preditor3d.lift import lift_region
 from preditor3d.reconstruct import CarveReconstructor
-from preditor3d.reconstruct.fit import FitReconstructor, opening_radius, slice_ellipses
+from preditor3d.reconstruct.fit import FitReconstructor, _levels, opening_radius, slice_ellipses
 from preditor3d.render import render
 from preditor3d.types import GridSpec, PatchedField, UserMasks
 from preditor3d.voxels import hull_candidates, project
@@ -149,6 +149,29 @@ def test_opening_radius_of_a_ball_and_of_the_hull_of_a_ball():
     assert _iou(opened, ball) > _iou(hull, ball) + 0.05 and _iou(opened, ball) > 0.8
 
 
+@pytest.mark.parametrize("slices", [False, True])
+def test_opening_radius_is_its_definition(slices):
+    """ρ(x) is the largest radius level r with a centre c (distance to the empty ≥ r) closer to x than
+    r + tol: checked against every (voxel, centre) pair on two overlapping balls off the grid's centre
+    (each level's transform runs in its centres' box only)."""
+    g = np.indices((22, 18, 26)).astype(float)
+    solid = (((g - np.array([8, 8, 9])[:, None, None, None]) ** 2).sum(0) < 36) | (
+        ((g - np.array([14, 10, 17])[:, None, None, None]) ** 2).sum(0) < 49)
+    tol = 1.0
+    rho = opening_radius(solid, 10.0, slices=slices, tol=tol)
+    sampling = (1.0, 1e6, 1.0) if slices else None
+    d = ndimage.distance_transform_edt(solid, sampling=sampling)
+    pts = np.argwhere(solid).astype(float)
+    scale = np.array([1.0, 1e6, 1.0]) if slices else np.ones(3)
+    dist = np.sqrt((((pts[:, None, :] - pts[None, :, :]) * scale) ** 2).sum(-1))  # (x, c)
+    d_c = d[solid]
+    expect = np.ones(len(pts), np.float32)
+    for r in _levels(min(float(d.max()), 10.0)):
+        expect[((d_c[None, :] >= r) & (dist < r + tol)).any(axis=1)] = r
+    np.testing.assert_array_equal(rho[solid], expect)
+    assert (rho[~solid] == 0).all()
+
+
 def test_slice_ellipses_of_a_rectangle_and_of_a_disc():
     """Each piece of a horizontal slice is measured against the ellipse inscribed in its bounding
     rectangle: a 29 × 11 rectangle's inscribed ellipse counts fully and its corners less (about 1/√2 at
@@ -248,3 +271,21 @@ def test_a_recolour_with_stray_new_matter_keeps_the_parts_shape(replaced_head):
     box = s["field_o"].sdf < 0
     lost_reshaped, lost_kept = (head & box & ~reshaped).sum(), (head & box & ~kept).sum()
     assert lost_reshaped > 20 * max(lost_kept, 1)  # measured 4057 against 32 of the head's voxels
+
+
+def test_an_edit_that_changes_no_shape_is_carvings(replaced_head):
+    """A pure recolour of the head changes no silhouette: fit has no new matter to shape, and its field is
+    carving's, bit for bit (so a recolour costs and scores what carving does)."""
+    from preditor3d.types import Views
+
+    s = replaced_head
+    views_o = s["views_o"]
+    rgb = views_o.rgb.copy()
+    rgb[ndimage.binary_erosion(views_o.silhouette, iterations=1) & (views_o.rgb[..., 1] > 0.5)] = [0.2, 0.3, 0.9]
+    edited = Views(rgb=rgb, alpha=views_o.alpha.copy(), rig=views_o.rig)
+    args = (edited, views_o, s["field_o"], s["masks"])
+    fit = FitReconstructor().reconstruct(*args, removed=s["removed"])
+    carve = CarveReconstructor().reconstruct(*args, removed=s["removed"])
+    np.testing.assert_array_equal(fit.sdf, carve.sdf)
+    np.testing.assert_array_equal(fit.color, carve.color)
+    assert (np.abs(fit.color - s["field_o"].color).max(axis=-1) > 0.1).sum() > 100  # it was recoloured

@@ -32,11 +32,29 @@ import numpy as np
 from scipy import ndimage
 
 from .._parallel import threads
+from ..fields.grid import bounding_box
 from ..types import Field, GridSpec, Mask3D, PatchedField, UserMasks, Views, owned
 from ..voxels import (Projection, block_sides, depth_voxel, field_depth, footprint_max, footprint_min,
                       hull_candidates, hull_test, mark_edited, project, project_voxels, rig_key, visibility)
-from ..fields.grid import bounding_box
 from .color import ColorConfig, paint_surface
+
+
+@dataclass(frozen=True)
+class Carving:
+    """What carving rules 1–3 decide, before any distance or colour is written."""
+
+    touch: np.ndarray
+    """T: sorted flat indices of the voxels a rule or the recolouring may change (less inert blocks)."""
+    flip: np.ndarray
+    """The voxels of T whose occupancy differs from the original's (sorted flat indices)."""
+    redo: np.ndarray
+    """The voxels whose distance is re-computed: the flips, and the part that goes away inside new matter."""
+    masks: np.ndarray
+    """(N,H,W) bool user masks."""
+    depth_o: np.ndarray
+    """(N,H,W) depth of the original in the views."""
+    tol: float
+    """The depth tolerance used (unit frame)."""
 
 
 @dataclass
@@ -82,6 +100,34 @@ class CarveReconstructor:
         """``removed``: the part that goes away (M_i lifted before the reconstruction). Carving keeps an
         original voxel unless a view shows background at it or sees past it; where new matter came, the
         part's voxels that stay solid are re-distanced and painted with the new matter around them."""
+        c = self.carving(edited, original_views, original, user_masks, removed)
+        if c is None:
+            return original
+        spec, rig, cand, redo = original.spec, original_views.rig, c.touch, c.redo
+        zone_box = zone_box_of(spec, original.trunc, redo) if len(redo) else None
+        # Everything written lies in the box of T and of the re-distanced zone; one voxel more holds the
+        # neighbours the colour's gradient reads. Field_e is Field_i plus that box (no A³ copies).
+        box = bounding_box_of(spec, cand, None if zone_box is None else (zone_box, None), pad=1)
+        sdf = owned(original.sdf_in(box))
+        zone = resample_sdf(sdf, box, original, c.flip, zone_box, redo, self.smooth) if len(redo) else None
+        if zone is not None:
+            # Re-distanced voxels of T in blocks skipped as inert may now lie on the surface: colour them too.
+            extra = zone_voxels(spec, zone)
+            extra = extra[cand[np.minimum(np.searchsorted(cand, extra), len(cand) - 1)] != extra]
+            extra = extra[in_touch(spec, rig, extra, c.masks, original_views.silhouette | edited.silhouette,
+                                   c.depth_o, c.tol)]
+            cand = np.insert(cand, np.searchsorted(cand, extra), extra)  # sorted, disjoint
+        result = PatchedField(original, box, sdf, owned(original.color_in(box)))
+        if self.paint == "views":
+            paint_surface(result, original, edited, cand, self.color, changed=zone, original_views=original_views)
+        elif self.paint == "best-view":
+            self._recolor(result, original, edited, cand, c.tol, zone)
+        return mark_edited(result, original, box)
+
+    def carving(self, edited: Views, original_views: Views, original: Field, user_masks: np.ndarray,
+                removed: Mask3D | None = None) -> Carving | None:
+        """Rules 1–3 alone: the touch region and the voxels whose occupancy flips (None when T is empty).
+        No distance or colour is computed: ``fit`` shapes this hull before it writes either."""
         rig = original_views.rig
         # The run checked both where it started (a no-op then); direct callers get the same messages.
         original_views.check_matches(edited)
@@ -104,8 +150,7 @@ class CarveReconstructor:
                            depth_kept=depth_k)
         cand, proj = touch_region(edited, original_views, original, masks, depth_o, tol, block_test=inert)
         if len(cand) == 0:
-            return original
-
+            return None
         # --- carving rules 1–3 --------------------------------------------------------------------
         cover = proj.lookup(edited.silhouette, fill=True)  # off-image views do not carve
         changed = proj.lookup(changed_px, fill=True)
@@ -135,75 +180,7 @@ class CarveReconstructor:
             # distance is re-computed with it (else its own surface, the old antenna's tip in the new box,
             # stays the original's and its triangles are kept) and its surface painted from the views.
             redo = np.union1d(flip, cand[occ_e & occ_o & removed.data.ravel()[cand]])
-        zone_box = self._zone_box(spec, original.trunc, redo) if len(redo) else None
-        # Everything written lies in the box of T and of the re-distanced zone; one voxel more holds the
-        # neighbours the colour's gradient reads. Field_e is Field_i plus that box (no A³ copies).
-        box = bounding_box_of(spec, cand, None if zone_box is None else (zone_box, None), pad=1)
-        sdf = owned(original.sdf_in(box))
-        zone = self._resample_sdf(sdf, box, original, flip, zone_box, redo) if len(redo) else None
-        if zone is not None:
-            # Re-distanced voxels of T in blocks skipped as inert may now lie on the surface: colour them too.
-            extra = _zone_voxels(spec, zone)
-            extra = extra[cand[np.minimum(np.searchsorted(cand, extra), len(cand) - 1)] != extra]
-            extra = extra[in_touch(spec, rig, extra, masks, original_views.silhouette | edited.silhouette,
-                                   depth_o, tol)]
-            cand = np.insert(cand, np.searchsorted(cand, extra), extra)  # sorted, disjoint
-        result = PatchedField(original, box, sdf, owned(original.color_in(box)))
-        result.cache["touch"] = cand  # T (less its inert blocks) for a caller that paints it itself (fit)
-        if self.paint == "views":
-            paint_surface(result, original, edited, cand, self.color, changed=zone, original_views=original_views)
-        elif self.paint == "best-view":
-            self._recolor(result, original, edited, cand, tol, zone)
-        return mark_edited(result, original, box)
-
-    @staticmethod
-    def _zone_box(spec: GridSpec, trunc: float, flip: np.ndarray) -> tuple[slice, slice, slice]:
-        """The box in which the signed distance is recomputed around the flipped voxels."""
-        r = int(np.ceil(trunc / spec.voxel_size)) + 2
-        idx = np.unravel_index(flip, spec.shape)
-        lo = [max(int(i.min()) - 2 * r, 0) for i in idx]
-        hi = [min(int(i.max()) + 2 * r + 1, spec.resolution) for i in idx]
-        return tuple(slice(a, b) for a, b in zip(lo, hi))
-
-    def _resample_sdf(self, patch: np.ndarray, patch_box: tuple[slice, slice, slice], original: Field,
-                      flip: np.ndarray, box: tuple[slice, slice, slice], redo: np.ndarray | None = None
-                      ) -> tuple[tuple[slice, slice, slice], np.ndarray]:
-        """Signed distance from the new occupancy (the original's with the ``flip`` voxels toggled),
-        written (into ``patch``, the sdf over ``patch_box``) near the ``redo`` voxels (the flips by
-        default: where it can differ from the original); returns that zone as (``box``, bool array over
-        it).
-
-        The distance transform runs per cluster of flips, in the cluster's box grown by twice the zone's
-        reach: scattered flips (collateral damage far apart) cost a few small boxes, not their common
-        bounding box."""
-        spec, h, trunc = original.spec, original.spec.voxel_size, original.trunc
-        r = int(np.ceil(trunc / h)) + 2
-        redo = flip if redo is None else redo
-        idx = np.stack(np.unravel_index(redo, spec.shape), axis=1)
-        flips = np.stack(np.unravel_index(flip, spec.shape), axis=1)
-        lo = np.array([sl.start for sl in box])
-        zone = np.zeros(tuple(sl.stop - sl.start for sl in box), dtype=bool)
-        for group in _clusters(idx, 2 * r):  # a handful of clusters, not voxels
-            g_lo = np.maximum(idx[group].min(axis=0) - 2 * r, 0)
-            g_hi = np.minimum(idx[group].max(axis=0) + 2 * r + 1, spec.resolution)
-            g_box = tuple(slice(int(a), int(b)) for a, b in zip(g_lo, g_hi))
-            occ = original.sdf[g_box] < 0
-            local_flips = flips - g_lo
-            inb = np.all((local_flips >= 0) & (local_flips < g_hi - g_lo), axis=1)
-            occ[tuple(local_flips[inb].T)] ^= True  # every flip in the box, this cluster's or not
-            local_idx = idx - g_lo
-            d_out = ndimage.distance_transform_edt(~occ)
-            d_in = ndimage.distance_transform_edt(occ)
-            local = np.where(occ, -(d_in - 0.5), d_out - 0.5) * h
-            if self.smooth > 0:
-                local = ndimage.gaussian_filter(local, self.smooth)
-            g_zone = np.zeros(occ.shape, dtype=bool)
-            g_zone[tuple(local_idx[group].T)] = True
-            g_zone = ndimage.binary_dilation(g_zone, iterations=r)
-            sub = patch[tuple(slice(sl.start - p.start, sl.stop - p.start) for sl, p in zip(g_box, patch_box))]
-            sub[g_zone] = np.clip(local[g_zone], -trunc, trunc).astype(np.float32)
-            zone[tuple(slice(a - o, b - o) for a, b, o in zip(g_lo, g_hi, lo))] |= g_zone
-        return box, zone
+        return Carving(cand, flip, redo, masks, depth_o, tol)
 
     def _recolor(self, field: PatchedField, original: Field, edited: Views, cand: np.ndarray, tol: float,
                  zone: tuple[tuple[slice, slice, slice], np.ndarray] | None) -> None:
@@ -250,6 +227,55 @@ class CarveReconstructor:
             src = vox[seen]
             _, nn = cKDTree(spec.flat_centers(src)).query(spec.flat_centers(unseen), workers=threads())
             patch[at(unseen)] = patch[at(src[nn])]
+
+
+def zone_box_of(spec: GridSpec, trunc: float, flip: np.ndarray) -> tuple[slice, slice, slice]:
+    """The box in which the signed distance is recomputed around the flipped voxels."""
+    r = int(np.ceil(trunc / spec.voxel_size)) + 2
+    idx = np.unravel_index(flip, spec.shape)
+    lo = [max(int(i.min()) - 2 * r, 0) for i in idx]
+    hi = [min(int(i.max()) + 2 * r + 1, spec.resolution) for i in idx]
+    return tuple(slice(a, b) for a, b in zip(lo, hi))
+
+def resample_sdf(patch: np.ndarray, patch_box: tuple[slice, slice, slice], original: Field, flip: np.ndarray,
+                 box: tuple[slice, slice, slice], redo: np.ndarray | None = None, smooth: float = 0.75
+                 ) -> tuple[tuple[slice, slice, slice], np.ndarray]:
+    """Signed distance from the new occupancy (the original's with the ``flip`` voxels toggled),
+    written (into ``patch``, the sdf over ``patch_box``) near the ``redo`` voxels (the flips by
+    default: where it can differ from the original); returns that zone as (``box``, bool array over
+    it). ``smooth``: the Gaussian sigma (voxels) on the distance transform.
+
+    The distance transform runs per cluster of flips, in the cluster's box grown by twice the zone's
+    reach: scattered flips (collateral damage far apart) cost a few small boxes, not their common
+    bounding box."""
+    spec, h, trunc = original.spec, original.spec.voxel_size, original.trunc
+    r = int(np.ceil(trunc / h)) + 2
+    redo = flip if redo is None else redo
+    idx = np.stack(np.unravel_index(redo, spec.shape), axis=1)
+    flips = np.stack(np.unravel_index(flip, spec.shape), axis=1)
+    lo = np.array([sl.start for sl in box])
+    zone = np.zeros(tuple(sl.stop - sl.start for sl in box), dtype=bool)
+    for group in _clusters(idx, 2 * r):  # a handful of clusters, not voxels
+        g_lo = np.maximum(idx[group].min(axis=0) - 2 * r, 0)
+        g_hi = np.minimum(idx[group].max(axis=0) + 2 * r + 1, spec.resolution)
+        g_box = tuple(slice(int(a), int(b)) for a, b in zip(g_lo, g_hi))
+        occ = original.sdf[g_box] < 0
+        local_flips = flips - g_lo
+        inb = np.all((local_flips >= 0) & (local_flips < g_hi - g_lo), axis=1)
+        occ[tuple(local_flips[inb].T)] ^= True  # every flip in the box, this cluster's or not
+        local_idx = idx - g_lo
+        d_out = ndimage.distance_transform_edt(~occ)
+        d_in = ndimage.distance_transform_edt(occ)
+        local = np.where(occ, -(d_in - 0.5), d_out - 0.5) * h
+        if smooth > 0:
+            local = ndimage.gaussian_filter(local, smooth)
+        g_zone = np.zeros(occ.shape, dtype=bool)
+        g_zone[tuple(local_idx[group].T)] = True
+        g_zone = ndimage.binary_dilation(g_zone, iterations=r)
+        sub = patch[tuple(slice(sl.start - p.start, sl.stop - p.start) for sl, p in zip(g_box, patch_box))]
+        sub[g_zone] = np.clip(local[g_zone], -trunc, trunc).astype(np.float32)
+        zone[tuple(slice(a - o, b - o) for a, b, o in zip(g_lo, g_hi, lo))] |= g_zone
+    return box, zone
 
 
 def kept_depth(original: Field, removed: Mask3D, rig) -> np.ndarray:
@@ -355,7 +381,7 @@ def inert_test(original: Field, silhouette_e: np.ndarray, changed_px: np.ndarray
     return test
 
 
-def _zone_voxels(spec: GridSpec, zone: tuple[tuple[slice, slice, slice], np.ndarray]) -> np.ndarray:
+def zone_voxels(spec: GridSpec, zone: tuple[tuple[slice, slice, slice], np.ndarray]) -> np.ndarray:
     """Flat grid indices of a zone's voxels (sorted)."""
     box, mask = zone
     local = np.unravel_index(np.flatnonzero(mask), mask.shape)

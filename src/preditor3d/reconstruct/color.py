@@ -94,7 +94,7 @@ def paint_surface(field: PatchedField, original: Field, views: Views, voxels: np
         # New surface: the original had none here, or the edit moved it (in the changed zone). An unseen
         # voxel of the original surface keeps its colour (a neighbour may be another object's).
         fresh = (np.abs(before) >= original.trunc) | (
-            np.isin(unseen, _as_flat(spec, changed)) & (np.abs(after - before) > spec.voxel_size))
+            _in_changed(spec, unseen, changed) & (np.abs(after - before) > spec.voxel_size))
         if original_views is not None:
             diff = np.abs(views.rgb - original_views.rgb).max(axis=-1) > config.changed
             diff |= views.silhouette != original_views.silhouette
@@ -218,11 +218,16 @@ def _local(spec: GridSpec, box: tuple[slice, slice, slice], flat: np.ndarray) ->
     return np.ravel_multi_index(tuple(i - sl.start for i, sl in zip(idx, box)), shape)
 
 
-def _as_flat(spec: GridSpec, changed: np.ndarray | Zone | None) -> np.ndarray:
-    if changed is None:
-        return np.zeros(0, np.int64)
+def _in_changed(spec: GridSpec, flat: np.ndarray, changed: np.ndarray | Zone | None) -> np.ndarray:
+    """Which voxels (flat grid indices) are among ``changed`` (flat indices, or a (box, bool array) zone,
+    looked up in place: a large zone is millions of voxels)."""
+    if changed is None or len(flat) == 0:
+        return np.zeros(len(flat), dtype=bool)
     if isinstance(changed, tuple):
         box, mask = changed
-        idx = np.stack(np.nonzero(mask), axis=1) + np.array([sl.start for sl in box])
-        return np.ravel_multi_index(tuple(idx.T), spec.shape)
-    return np.asarray(changed, dtype=np.int64)
+        idx = np.stack(np.unravel_index(flat, spec.shape), axis=1) - np.array([sl.start for sl in box])
+        ok = np.all((idx >= 0) & (idx < np.array(mask.shape)), axis=1)
+        out = np.zeros(len(flat), dtype=bool)
+        out[ok] = mask[tuple(idx[ok].T)]
+        return out
+    return np.isin(flat, np.asarray(changed, dtype=np.int64))

@@ -35,8 +35,13 @@ still those of the edited views:
    ``removed`` too: new matter may stand where the old part was, also where the old part hid it (a
    sphere replacing a box head). Nothing grows outside H.
 4. The signed distance is re-computed from the new occupancy near the changed voxels (distance
-   transforms, Gaussian-smoothed); colour comes from :func:`.color.paint_surface` (visibility against
-   the reconstructed field, view-angle weights, no spill).
+   transforms per cluster of changes, Gaussian-smoothed, :func:`.carve.resample_sdf`); colour comes from
+   :func:`.color.paint_surface` (visibility against the reconstructed field, view-angle weights, no
+   spill).
+
+An edit that changes (almost) no silhouette inside the masks, a recolour, has no new shape to fit: its
+result is carving's, bit for bit (``reshape_min_change``). The hull is carving's occupancy alone
+(:meth:`.carve.CarveReconstructor.carving`): its distance and colours would be thrown away.
 
 Why this and not an SDF optimised against silhouette losses with a curvature prior: four views give
 silhouettes only, and the usual minimal-surface prior under silhouette constraints degenerates (the
@@ -59,21 +64,25 @@ import numpy as np
 from scipy import ndimage
 
 from ..fields.grid import bounding_box
-from ..types import Field, GridSpec, Mask3D, PatchedField, Views, owned
+from ..types import Field, GridSpec, Mask3D, PatchedField, UserMasks, Views, owned
 from ..voxels import (
-    edited_box,
-    field_depth,
     mark_edited,
     project,
 )
-from .carve import CarveReconstructor, kept_depth, touch_region
+from .carve import (
+    CarveReconstructor,
+    bounding_box_of,
+    kept_depth,
+    resample_sdf,
+    zone_box_of,
+)
 from .color import ColorConfig, paint_surface
 
 Box = tuple[slice, slice, slice]
 
 
 def _hull() -> CarveReconstructor:
-    """Carving without its colour step (``fit`` paints the surface it keeps)."""
+    """Carving's rules with hidden adds: ``fit`` takes its occupancy alone (:meth:`~.carve.CarveReconstructor.carving`)."""
     return CarveReconstructor(paint="none", hidden_adds=True)
 
 
@@ -104,12 +113,15 @@ class FitReconstructor:
     """Shape the hull's voxels of the part that goes away (``removed``) like new ones (True), or keep
     every voxel of the original that the hull keeps (False; as before ``removed`` was passed)."""
     reshape_min_change: float = 0.02
-    """The part that goes away is reshaped only when the edit changes this share of the original's
-    silhouette pixels inside the user masks (gained or lost). A recoloured robot body with a speck of
-    collateral damage (24 new voxels) changes almost none; reshaping it took it from 0.52 to 4.4 ×10⁻³
-    Chamfer."""
+    """The share of the original's silhouette pixels inside the user masks that the edit must change
+    (gained or lost) for it to bring a new shape. Below it (a recolour, perhaps with a speck of collateral
+    damage) fit has nothing to shape and the result is carving's (``carving``, exactly); at or above it
+    the part that goes away is reshaped like new matter. Reshaping a recoloured robot body for its
+    speck (24 new voxels) took it from 0.52 to 4.4 ×10⁻³ Chamfer."""
+    carving: CarveReconstructor = field(default_factory=CarveReconstructor)
+    """The reconstruction of an edit that changes no shape (below ``reshape_min_change``)."""
     carve: CarveReconstructor = field(default_factory=_hull)
-    """The hull it starts from (its colour is not used: the surface is painted afterwards)."""
+    """The hull it starts from (its rules only: the distance and colour are fit's own)."""
     color: ColorConfig = field(default_factory=ColorConfig)
     """How the new surface is coloured."""
 
@@ -118,54 +130,57 @@ class FitReconstructor:
         """``removed``: the part that goes away (M_i lifted on the original before the reconstruction);
         its voxels in the hull are shaped like new ones, so a new part takes the old one's place only as
         far as its silhouettes need (a cone replacing a wider box head is a cone, not the box's corners)."""
-        if removed is not None and removed.spec != original.spec:
-            raise ValueError("removed must be on the original field's grid (GridSpec)")
-        hull = self.carve.reconstruct(edited, original_views, original, user_masks, removed=removed)
-        if hull is original:
+        original_views.check_matches(edited)
+        masks = np.asarray(UserMasks.of(user_masks, original_views, allow_empty=True))
+        if _silhouette_change(edited, original_views, masks) < self.reshape_min_change:
+            return self.carving.reconstruct(edited, original_views, original, masks, removed=removed)
+        c = self.carve.carving(edited, original_views, original, masks, removed=removed)
+        if c is None:
             return original
-        box = edited_box(hull, original)
-        if box is None:
-            return original
-        spec, h = original.spec, original.spec.voxel_size
-        rig = original_views.rig
-        depth_o = original_views.depth if original_views.depth is not None else field_depth(original, rig)
-        masks = np.asarray(user_masks, dtype=bool)
-        cand = hull.cache.get("touch")  # the hull's touch region T, where colour may change
-        if cand is None:
-            cand, _ = touch_region(edited, original_views, original, masks, depth_o, self.tol_voxels * h)
+        spec, rig, cand = original.spec, original_views.rig, c.touch
+        hull_flip = c.flip
 
-        occ_h = hull.sdf_in(box) < 0
+        def occ_hull(b: Box) -> np.ndarray:
+            """The hull's occupancy over a box: the original's, carving's flips toggled."""
+            return _toggled(original.sdf_in(b) < 0, hull_flip, b, spec)
+
+        box = _union_box(spec, [_box_of(cand, spec)], pad=1)  # T holds every flip
+        occ_h = occ_hull(box)
         occ_o = original.sdf_in(box) < 0
         new = occ_h & ~occ_o
-        depth_kept = depth_o
+        depth_kept = c.depth_o
         if removed is not None and self.reshape_removed:
             going = occ_h & occ_o & removed.data[box]
             # the old part's voxels are free, what stays is seen past them: where the edit changes the shape
             # (not a recolour with a speck of collateral damage, which would reshape the whole part)
-            if going.any() and new.any() and _silhouette_change(edited, original_views, masks) >= self.reshape_min_change:
+            if going.any():  # (the edit changes the shape: see reshape_min_change)
                 new = new | going
                 depth_kept = kept_depth(original, removed, rig)
-        occ = occ_h.copy()
+        occ = occ_h
         if new.any():
-            occ = self._largest_balls(hull, original, edited, original_views, depth_kept, box, new)
-        flip = occ != occ_o
+            occ = self._largest_balls(occ_hull, original, edited, original_views, depth_kept, box, new)
+        local = np.flatnonzero(occ != occ_o)
+        flip = np.ravel_multi_index(tuple(i + sl.start for i, sl in zip(np.unravel_index(local, occ.shape), box)),
+                                    spec.shape)
         # Field_e = Field_i plus a box holding T, the re-distanced zone and one voxel for gradients.
-        out_box = _union_box(spec, [box] + ([_box_of(cand, spec)] if len(cand) else []), pad=1)
+        zone_box = zone_box_of(spec, original.trunc, flip) if len(flip) else None
+        out_box = bounding_box_of(spec, cand, None if zone_box is None else (zone_box, None), pad=1)
         sdf = owned(original.sdf_in(out_box))
         color = owned(original.color_in(out_box))
         zone = None
-        if flip.any():
-            zone = self._redistance(sdf, out_box, original, occ, occ_o, box)
+        if len(flip):  # the distance of the new occupancy, per cluster of flips
+            zone = resample_sdf(sdf, out_box, original, flip, zone_box, smooth=self.smooth)
         result = PatchedField(original, out_box, sdf, color)
-        vox = cand if zone is None else np.union1d(cand, zone)
+        vox = cand if zone is None else _union_sorted(spec, out_box, cand, zone)
         paint_surface(result, original, edited, vox, self.color, changed=zone, original_views=original_views)
         return mark_edited(result, original, out_box)
 
     # ------------------------------------------------------------------------------ step 1–3
-    def _largest_balls(self, hull: Field, original: Field, edited: Views, original_views: Views,
+    def _largest_balls(self, occ_hull, original: Field, edited: Views, original_views: Views,
                        depth_kept: np.ndarray, box: Box, removable: np.ndarray) -> np.ndarray:
         """The hull's occupancy over ``box`` without the ``removable`` voxels that no silhouette needs;
-        ``depth_kept`` is the depth of what stays fixed (the original, less the part that goes away)."""
+        ``occ_hull(box)`` gives the hull's occupancy over a box; ``depth_kept`` is the depth of what stays
+        fixed (the original, less the part that goes away)."""
         spec = original.spec
         nbox = bounding_box(removable)
         ext = max(sl.stop - sl.start for sl in nbox)
@@ -175,7 +190,7 @@ class FitReconstructor:
         lo = [sl.start + n.start for sl, n in zip(box, nbox)]
         hi = [sl.start + n.stop for sl, n in zip(box, nbox)]
         wbox = tuple(slice(max(a - pad, 0), min(b + pad, spec.resolution)) for a, b in zip(lo, hi))
-        occ_w = hull.sdf_in(wbox) < 0
+        occ_w = occ_hull(wbox)
         inner = tuple(slice(max(b.start, w.start), min(b.stop, w.stop)) for b, w in zip(box, wbox))
         in_box = tuple(slice(i.start - b.start, i.stop - b.start) for i, b in zip(inner, box))
         in_w = tuple(slice(i.start - w.start, i.stop - w.start) for i, w in zip(inner, wbox))
@@ -186,7 +201,7 @@ class FitReconstructor:
         solid = occ_w & rem_w if self.own_balls else occ_w
         occ_w &= self._keep(self._radius(solid, r_cap), occ_w, rem_w, wbox, edited, original_views, depth_kept,
                             original)
-        out = hull.sdf_in(box) < 0
+        out = occ_hull(box)
         out[in_box] = occ_w[in_w]
         return out
 
@@ -241,26 +256,6 @@ class FitReconstructor:
         keep.ravel()[cand[drop]] = False
         return keep
 
-    # ------------------------------------------------------------------------------ step 4
-    def _redistance(self, sdf: np.ndarray, out_box: Box, original: Field, occ: np.ndarray, occ_o: np.ndarray,
-                    box: Box) -> np.ndarray:
-        """Write the signed distance of ``occ`` (over ``box``) into ``sdf`` (over ``out_box``) near the
-        voxels that differ from the original; returns those zone voxels as flat grid indices."""
-        spec, h, trunc = original.spec, original.spec.voxel_size, original.trunc
-        r = int(np.ceil(trunc / h)) + 2
-        flip = occ != occ_o
-        d_out = ndimage.distance_transform_edt(~occ)
-        d_in = ndimage.distance_transform_edt(occ)
-        local = np.where(occ, -(d_in - 0.5), d_out - 0.5).astype(np.float32)
-        if self.smooth > 0:
-            local = ndimage.gaussian_filter(local, self.smooth)
-        zone = ndimage.binary_dilation(flip, iterations=r)
-        sub = sdf[tuple(slice(b.start - o.start, b.stop - o.start) for b, o in zip(box, out_box))]
-        sub[zone] = np.clip(local[zone] * h, -trunc, trunc)
-        local_idx = np.stack(np.nonzero(zone), axis=1) + np.array([sl.start for sl in box])
-        return np.ravel_multi_index(tuple(local_idx.T), spec.shape)
-
-
 def _slice_pieces(solid: np.ndarray) -> tuple[np.ndarray, int]:
     """Labels of the pieces of each horizontal (y) slice of ``solid`` (4-connected in the slice)."""
     flat = np.zeros((3, 3, 3), bool)
@@ -310,9 +305,21 @@ def opening_radius(solid: np.ndarray, r_max: float, slices: bool = False, tol: f
         centres = d >= r
         if not centres.any():
             break
-        inside = ndimage.distance_transform_edt(~centres, sampling=sampling) < r + tol
-        rho[inside & solid] = r
+        # The balls lie within r + tol of their centres: the transform runs in the centres' box grown by
+        # that much, which holds every centre (so its distances are exact there) and shrinks as r grows.
+        grow = int(np.ceil(r + tol)) + 1
+        reach = [0 if slices and axis == 1 else grow for axis in range(3)]
+        crop = tuple(_span(centres.any(axis=tuple(a for a in range(3) if a != axis)), reach[axis])
+                     for axis in range(3))
+        inside = ndimage.distance_transform_edt(~centres[crop], sampling=sampling) < r + tol
+        rho[crop][inside & solid[crop]] = r
     return rho
+
+
+def _span(hit: np.ndarray, pad: int) -> slice:
+    """The slice from the first to the last True of a 1D bool array, grown by ``pad`` within it."""
+    idx = np.flatnonzero(hit)
+    return slice(max(int(idx[0]) - pad, 0), min(int(idx[-1]) + 1 + pad, len(hit)))
 
 
 def _levels(r_max: float) -> list[float]:
@@ -327,6 +334,26 @@ def _silhouette_change(edited: Views, original_views: Views, masks: np.ndarray) 
     """Pixels whose silhouette the edit changed inside the masks, as a share of the original's there."""
     inside = original_views.silhouette & masks
     return float(((edited.silhouette != original_views.silhouette) & masks).sum() / max(int(inside.sum()), 1))
+
+
+def _union_sorted(spec: GridSpec, box: Box, flat: np.ndarray, zone: tuple[Box, np.ndarray]) -> np.ndarray:
+    """Sorted flat grid indices of the voxels in ``flat`` or in ``zone``, both inside ``box`` (a bool
+    array over the box: np.union1d sorts millions of indices on a large recolour)."""
+    mark = np.zeros(tuple(sl.stop - sl.start for sl in box), bool)
+    lo = np.array([sl.start for sl in box])
+    mark[tuple(np.stack(np.unravel_index(flat, spec.shape), axis=1).T - lo[:, None])] = True
+    zbox, zmask = zone
+    mark[tuple(slice(z.start - b.start, z.stop - b.start) for z, b in zip(zbox, box))] |= zmask
+    local = np.unravel_index(np.flatnonzero(mark), mark.shape)
+    return np.ravel_multi_index(tuple(i + o for i, o in zip(local, lo)), spec.shape)
+
+
+def _toggled(occ: np.ndarray, flip: np.ndarray, box: Box, spec: GridSpec) -> np.ndarray:
+    """``occ`` (a bool array over ``box``) with the ``flip`` voxels (flat grid indices) in the box toggled."""
+    idx = np.stack(np.unravel_index(flip, spec.shape), axis=1) - np.array([sl.start for sl in box])
+    inb = np.all((idx >= 0) & (idx < np.array(occ.shape)), axis=1)
+    occ[tuple(idx[inb].T)] ^= True
+    return occ
 
 
 def _box_of(flat: np.ndarray, spec: GridSpec) -> Box:
