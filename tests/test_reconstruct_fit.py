@@ -15,7 +15,7 @@ from preditor3d.cameras import four_view_rig
 from preditor3d.fields import from_mesh
 from preditor3d.lift import lift_region
 from preditor3d.reconstruct import CarveReconstructor
-from preditor3d.reconstruct.fit import FitReconstructor, _levels, opening_radius, slice_ellipses
+from preditor3d.reconstruct.fit import FitReconstructor, _levels, fragments, opening_radius, slice_ellipses
 from preditor3d.render import render
 from preditor3d.types import GridSpec, PatchedField, UserMasks
 from preditor3d.voxels import hull_candidates, project
@@ -170,6 +170,23 @@ def test_opening_radius_is_its_definition(slices):
         expect[((d_c[None, :] >= r) & (dist < r + tol)).any(axis=1)] = r
     np.testing.assert_array_equal(rho[solid], expect)
     assert (rho[~solid] == 0).all()
+
+
+def test_fragments_are_small_floating_pieces_of_new_matter_alone():
+    """A speck of new matter floating free goes; the same speck touching what stays, or the box's face
+    (beyond which it may join something), stays, and so does a floating piece large enough to be a part."""
+    occ = np.zeros((40, 40, 40), bool)
+    new = np.zeros_like(occ)
+    occ[5:20, 5:20, 5:20] = True  # what stays
+    occ[20:30, 8:16, 8:16] = new[20:30, 8:16, 8:16] = True  # the new part, on it
+    occ[33:35, 30:32, 30:32] = new[33:35, 30:32, 30:32] = True  # a floating speck (8 voxels)
+    occ[20:22, 17:19, 17:19] = new[20:22, 17:19, 17:19] = True  # a speck touching what stays
+    occ[38:40, 0:2, 36:38] = new[38:40, 0:2, 36:38] = True  # a speck on the box's faces
+    occ[30:40, 25:35, 2:12] = False
+    occ[31:37, 26:32, 3:9] = new[31:37, 26:32, 3:9] = True  # a floating piece of 216 voxels
+    drop = fragments(occ, new, 0.05)
+    assert drop[33:35, 30:32, 30:32].all() and drop.sum() == 8
+    assert not fragments(occ, new, 0.0).any()
 
 
 def test_slice_ellipses_of_a_rectangle_and_of_a_disc():

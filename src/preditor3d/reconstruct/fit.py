@@ -25,15 +25,17 @@ still those of the edited views:
    allows is r(p) = max ρ over those voxels. A voxel's threshold τ(x) is the smallest r(p) over the
    views in which it can be what the pixel shows.
 3. **Keep** the new voxels with ρ(x) ≥ τ(x) (the voxel achieving r(p) always passes, so every
-   new-content pixel keeps a voxel): each slice is its inscribed ellipse, grown only where a view's
-   silhouette needs a corner or an edge. A new voxel that no view can show (hidden behind the original in
+   new-content pixel keeps a voxel, fragments aside): each slice is its inscribed ellipse, grown only
+   where a view's silhouette needs a corner or an edge. A new voxel that no view can show (hidden behind the original in
    every view that would see it) has no evidence and goes too. Voxels the original holds are kept,
    except those of the part that goes away (``removed``: M_i, which the pipeline lifts before
    reconstructing, with the hidden rest of the mesh pieces the edit takes away: the far side of a
    replaced wheel): they are shaped like new ones and judged against the depth of what stays, so a
    cone that replaces a wider box head is a cone, not the box's corners. The hull H itself is told
    ``removed`` too: new matter may stand where the old part was, also where the old part hid it (a
-   sphere replacing a box head). Nothing grows outside H.
+   sphere replacing a box head). Nothing grows outside H. A piece of the kept new matter that floats
+   free of everything that stays and holds under 5 % of it goes (``fragment_share``): a few pixels the
+   hull's phantom explained better than the part did (loose bits beside a cone replacing a wheel).
 4. The signed distance is re-computed from the new occupancy near the changed voxels (distance
    transforms per cluster of changes, Gaussian-smoothed, :func:`.carve.resample_sdf`); colour comes from
    :func:`.color.paint_surface` (visibility against the reconstructed field, view-angle weights, no
@@ -118,6 +120,10 @@ class FitReconstructor:
     damage) fit has nothing to shape and the result is carving's (``carving``, exactly); at or above it
     the part that goes away is reshaped like new matter. Reshaping a recoloured robot body for its
     speck (24 new voxels) took it from 0.52 to 4.4 ×10⁻³ Chamfer."""
+    fragment_share: float = 0.05
+    """A piece of the kept new matter that touches nothing that stays (a fragment floating beside the new
+    part, where the hull's phantom explained a few pixels better than the part did) is dropped when it
+    holds less than this share of the kept new voxels; 0 keeps every one."""
     carving: CarveReconstructor = field(default_factory=CarveReconstructor)
     """The reconstruction of an edit that changes no shape (below ``reshape_min_change``)."""
     carve: CarveReconstructor = field(default_factory=_hull)
@@ -201,6 +207,8 @@ class FitReconstructor:
         solid = occ_w & rem_w if self.own_balls else occ_w
         occ_w &= self._keep(self._radius(solid, r_cap), occ_w, rem_w, wbox, edited, original_views, depth_kept,
                             original)
+        if self.fragment_share > 0:
+            occ_w &= ~fragments(occ_w, rem_w, self.fragment_share)
         out = occ_hull(box)
         out[in_box] = occ_w[in_w]
         return out
@@ -255,6 +263,26 @@ class FitReconstructor:
             drop &= np.isfinite(tau)
         keep.ravel()[cand[drop]] = False
         return keep
+
+def fragments(occ: np.ndarray, new: np.ndarray, share: float) -> np.ndarray:
+    """Bool over ``occ``'s box: the pieces of ``occ`` (26-connected) made of ``new`` voxels alone that touch
+    neither a voxel that stays (``occ & ~new``) nor the box's faces (beyond which they may join one), and
+    hold fewer than ``share`` of the ``new`` voxels of ``occ``."""
+    labels, n = ndimage.label(occ, structure=np.ones((3, 3, 3), bool))
+    out = np.zeros(occ.shape, bool)
+    if n <= 1:
+        return out
+    size = np.bincount(labels.ravel(), minlength=n + 1)
+    attached = np.bincount(labels[occ & ~new], minlength=n + 1) > 0
+    for axis in range(3):
+        for end in (0, -1):
+            attached[np.unique(np.take(labels, end, axis=axis))] = True
+    attached[0] = True
+    drop = ~attached & (size < share * int((occ & new).sum()))
+    if drop.any():
+        out = drop[labels]
+    return out
+
 
 def _slice_pieces(solid: np.ndarray) -> tuple[np.ndarray, int]:
     """Labels of the pieces of each horizontal (y) slice of ``solid`` (4-connected in the slice)."""
