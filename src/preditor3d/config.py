@@ -20,10 +20,11 @@ class EditConfig:
     """A: voxels per side of the editing grid, 64 (fast), 128 or 256 (finest)."""
     merge: MergeConfig = field(default_factory=MergeConfig)
     """Alg. 1's mode, dilation d and θ."""
-    reconstruct: Literal["carve", "fit", "gtr"] = "carve"
-    """How the edited object is reconstructed from the edited views: carve (model-free silhouette carving,
-    offline), fit (carving made as round as the silhouettes allow: the largest balls inside the hull;
-    offline) or gtr (the paper's feed-forward GTR; torch and its weights, --weights-gtr)."""
+    reconstruct: Literal["carve", "fit", "gtr"] = "fit"
+    """How the edited object is reconstructed from the edited views: fit (the default: silhouette carving
+    made as round as the silhouettes allow, each horizontal slice the ellipse inscribed in its bounding
+    rectangle; offline), carve (the visual hull of the edited views; offline) or gtr (the paper's
+    feed-forward GTR; torch and its weights, --weights-gtr)."""
     lift: Literal["visibility", "colour"] = "visibility"
     """How the 2D regions become 3D masks: visibility (each voxel by the views that see it) or colour (the
     paper's Sec. 3.3: the regions painted in a preset colour, reconstructed, and read back by colour)."""

@@ -25,6 +25,7 @@ import numpy as np
 from PIL import Image
 
 from ..asset import Asset, load_asset, write_scene
+from ..config import EditConfig
 from ..document import write_result
 from ..demo import strip
 from ..meshfiles import companions
@@ -50,7 +51,7 @@ class EditOptions:
     regions: str = "change"
     merge: str = "average"
     resolution: int = 128
-    reconstruct: str = "carve"
+    reconstruct: str = EditConfig.reconstruct
     seed: int = 0
     steps: int = 41
     guidance: float = 10.0
@@ -58,7 +59,7 @@ class EditOptions:
     def cli_options(self, mvdream: bool) -> dict:
         """The options as the ``edit`` command takes them (without dashes), for recipe.json."""
         out: dict = {"resolution": int(self.resolution), "merge": self.merge, "regions": self.regions}
-        if self.reconstruct != "carve":  # the command has one backend today; name another only when used
+        if self.reconstruct != EditConfig.reconstruct:  # the command's default goes unnamed
             out["reconstruct"] = self.reconstruct
         if mvdream:
             out |= {"seed": int(self.seed), "steps": int(self.steps), "guidance": float(self.guidance)}

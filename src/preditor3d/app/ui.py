@@ -17,6 +17,7 @@ from pathlib import Path
 import gradio as gr
 import numpy as np
 
+from ..config import EditConfig
 from ..gtedit import BUNDLED
 from ..limits import MAX_STEPS
 from ..merge.config import MODES
@@ -159,7 +160,8 @@ def build_blocks(settings: AppSettings) -> gr.Blocks:
                              info="none: the reconstruction alone; copy: paste; average: Alg. 1", elem_id="merge")
             resolution = gr.Dropdown(list(RESOLUTIONS), value=128, label="Resolution (voxels per side)",
                                      elem_id="resolution")
-            reconstruct = gr.Dropdown(list(RECONSTRUCTORS.names), value="carve", label="Reconstruction backend",
+            reconstruct = gr.Dropdown(list(RECONSTRUCTORS.names), value=EditConfig.reconstruct,
+                                      label="Reconstruction backend",
                                       elem_id="reconstruct")
         run = gr.Button("Run the edit", variant="primary", elem_id="run")
 
