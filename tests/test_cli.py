@@ -76,6 +76,23 @@ def test_no_command_prints_help_and_fails(capsys):
     assert code == 2 and "usage: preditor3d" in out
 
 
+def test_a_signal_that_an_import_turned_into_an_error_is_an_interrupt(capsys, monkeypatch):
+    """Ctrl-C while numpy's C part loads comes out as an ImportError (of "datetime"); the run was
+    interrupted all the same: status 130 and the one line, not an import error or a traceback."""
+    import signal
+
+    import preditor3d.cli as cli
+    from preditor3d import _signals
+
+    def broken():
+        raise ImportError('PyCapsule_Import could not import module "datetime"')
+
+    monkeypatch.setattr(_signals, "_received", [signal.SIGINT])
+    monkeypatch.setattr(cli, "build_parser", broken)
+    code, out, err = run_main(["edit"], capsys)
+    assert code == 130 and out == "" and err == "preditor3d: interrupted; nothing was written\n"
+
+
 def test_edit_help_lists_every_option(capsys):
     _, out, _ = run_main(["edit", "--help"], capsys)
     for flag in ("--masks", "--edited-views", "--source", "--target", "--merge", "--resolution", "--dilation",

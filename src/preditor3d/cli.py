@@ -691,31 +691,14 @@ def main(argv: list[str] | None = None) -> int:
         check_interrupted()
         return code
     except KeyboardInterrupt:
-        signum = interrupted_by()
-        import signal
-
-        name = "terminated" if signum == signal.SIGTERM else "interrupted"
-        from .safeio import written_outputs
-
-        done = written_outputs()[n_written:]  # a signal during or after the moves: the output is there
-        print(f"preditor3d: {name}; " + (f"{done[-1]} had already been written in full" if done
-                                         else "nothing was written"), file=sys.stderr)
-        code = 143 if signum == signal.SIGTERM else 130
-        if argv is None:  # the console command: end here, with nothing half-finished left to tear down
-            # (the staging folders are gone already). Interpreter shutdown after an interrupt in the middle
-            # of a stage could free extension objects (Embree scenes) in an order that crashes, and a
-            # further Ctrl-C during it would print a traceback.
-            for s in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(s, signal.SIG_IGN)
-            sys.stdout.flush()
-            sys.stderr.flush()
-            import os
-
-            os._exit(code)
-        return code
+        return _interrupted(argv, n_written)
     except SystemExit:
         raise
     except BaseException as exc:  # noqa: BLE001 - the one place every error becomes one line
+        if interrupted_by() is not None:
+            # A signal that an extension's import turned into another error (numpy's C start-up reports
+            # Ctrl-C as an ImportError of "datetime"): the run was interrupted, and numpy is half-loaded.
+            return _interrupted(argv, n_written)
         if debug:
             import traceback
 
@@ -735,6 +718,33 @@ def main(argv: list[str] | None = None) -> int:
             return EXIT_INTERNAL
         print(f"preditor3d: error: {line}", file=sys.stderr)
         return EXIT_USAGE
+
+
+def _interrupted(argv: list[str] | None, n_written: int) -> int:
+    """The one line and exit status (130, 143 for SIGTERM) of a run a signal stopped."""
+    import signal
+
+    from ._signals import interrupted_by
+    from .safeio import written_outputs
+
+    signum = interrupted_by()
+    name = "terminated" if signum == signal.SIGTERM else "interrupted"
+    done = written_outputs()[n_written:]  # a signal during or after the moves: the output is there
+    print(f"preditor3d: {name}; " + (f"{done[-1]} had already been written in full" if done
+                                     else "nothing was written"), file=sys.stderr)
+    code = 143 if signum == signal.SIGTERM else 130
+    if argv is None:  # the console command: end here, with nothing half-finished left to tear down
+        # (the staging folders are gone already). Interpreter shutdown after an interrupt in the middle
+        # of a stage could free extension objects (Embree scenes) in an order that crashes, and a
+        # further Ctrl-C during it would print a traceback.
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, signal.SIG_IGN)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        import os
+
+        os._exit(code)
+    return code
 
 
 def _user_error_types() -> tuple[type[BaseException], ...]:
