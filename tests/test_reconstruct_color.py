@@ -128,3 +128,28 @@ def test_bad_settings_are_refused():
         ColorConfig(tol_voxels=0)
     with pytest.raises(ValueError, match="invalid colour settings"):
         ColorConfig(min_facing=1.5)
+
+
+def test_unseen_surface_of_the_part_that_goes_is_filled_but_not_what_stays_beside_it(recoloured):
+    """M_i (``gone``) holds the sphere's bottom cap, seen by no view: its voxels more than ``gone_margin``
+    from the surface of what stays take the new colour of their neighbours (a new box's top replacing an
+    antenna ball); those within the margin, where M_i's edge may hold some of what stays, keep theirs."""
+    field, green_views, _ = recoloured
+    spec, h = field.spec, field.spec.voxel_size
+    vox = np.flatnonzero((np.abs(field.sdf) < field.trunc).ravel())
+    plain = _patched(field)
+    unseen = np.setdiff1d(vox, paint_surface(plain, field, green_views, vox))
+    y = spec.flat_centers(unseen)[:, 1]
+    cut = np.quantile(y, 0.5)  # the cap: the lower half of the unseen voxels
+    gone = (spec.flat_centers(np.arange(spec.shape[0] ** 3))[:, 1] < cut).reshape(spec.shape)
+    out = _patched(field)
+    paint_surface(out, field, green_views, vox, gone=gone)
+    far, near, stays = unseen[y < cut - 3 * h], unseen[(y < cut) & (y > cut - 1.5 * h)], unseen[y >= cut]
+    assert len(far) > 20 and len(near) > 20 and len(stays) > 20
+    col, col_o = out.color.reshape(-1, 3), field.color.reshape(-1, 3)
+    target = green_views.rgb[green_views.silhouette].mean(0)
+    assert np.abs(col[far] - target).max(axis=1).max() < 0.05
+    np.testing.assert_array_equal(col[stays], col_o[stays])
+    assert (col[near] == col_o[near]).all(axis=1).mean() > 0.8  # beside what stays: mostly kept
+    with pytest.raises(ValueError, match="invalid colour settings"):
+        ColorConfig(gone_margin=-1)

@@ -119,7 +119,8 @@ class CarveReconstructor:
             cand = np.insert(cand, np.searchsorted(cand, extra), extra)  # sorted, disjoint
         result = PatchedField(original, box, sdf, owned(original.color_in(box)))
         if self.paint == "views":
-            paint_surface(result, original, edited, cand, self.color, changed=zone, original_views=original_views)
+            paint_surface(result, original, edited, cand, self.color, changed=zone, original_views=original_views,
+                          gone=None if removed is None else removed.data)
         elif self.paint == "best-view":
             self._recolor(result, original, edited, cand, c.tol, zone)
         return mark_edited(result, original, box)

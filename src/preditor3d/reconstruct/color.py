@@ -53,23 +53,29 @@ class ColorConfig:
     """Unseen voxels average this many nearest seen ones (inverse distance)."""
     changed: float = 0.15
     """A pixel whose colour differs from the original view's by more than this (any channel) changed."""
+    gone_margin: float = 2.0
+    """Unseen voxels of the part that goes away take their neighbours' colour when further than this many
+    voxels from the surface of what stays (M_i's edge, as imprecise as the 2D masks, may hold some of it)."""
 
     def __post_init__(self) -> None:
         if self.tol_voxels <= 0 or self.edge_px < 0 or self.fade_px < 0 or not 0 <= self.min_facing < 1 \
-                or self.neighbours < 1:
+                or self.neighbours < 1 or self.gone_margin < 0:
             raise ValueError(f"invalid colour settings: {self}")
 
 
 def paint_surface(field: PatchedField, original: Field, views: Views, voxels: np.ndarray,
                   config: ColorConfig = ColorConfig(), changed: np.ndarray | Zone | None = None,
-                  original_views: Views | None = None) -> np.ndarray:
+                  original_views: Views | None = None, gone: np.ndarray | None = None) -> np.ndarray:
     """Colour the surface voxels among ``voxels`` (flat indices; any outside ``field.box`` are skipped)
     from ``views``, writing into ``field.patch_color``. ``changed``: voxels whose surface may be new (flat
     indices, or carving's (box, bool array) zone): unseen ones there whose distance moved by more than a
     voxel take their seen neighbours' colour, and so do unseen ones that every view shows changed (pixel
     colour differs from ``original_views``' by more than ``config.changed``, when given: what the
-    original showed there is gone); other unseen ones keep the original's. Returns the flat indices of
-    the voxels coloured from a view."""
+    original showed there is gone); unseen ones in ``gone`` (an A³ bool grid: M_i, the part that goes
+    away) more than ``config.gone_margin`` voxels from the surface of what stays (a new box's top, seen
+    by no view, kept the purple of the antenna ball it replaced; M_i's edge is only as precise as the
+    2D masks, so the head's top beside the box keeps its own colour); other unseen ones keep the
+    original's. Returns the flat indices of the voxels coloured from a view."""
     spec = field.spec
     voxels = np.asarray(voxels, dtype=np.int64)
     idx = np.stack(np.unravel_index(voxels, spec.shape), axis=1)
@@ -100,6 +106,8 @@ def paint_surface(field: PatchedField, original: Field, views: Views, voxels: np
             diff |= views.silhouette != original_views.silhouette
             proj = project(spec.flat_centers(unseen), views.rig)
             fresh |= proj.lookup(diff, fill=True).all(axis=0) & proj.inside.any(axis=0)
+        if gone is not None:
+            fresh |= _gone_from_what_stays(field, original, unseen, gone, config.gone_margin)
         unseen = unseen[fresh]
         if len(unseen):
             src = vox[seen]
@@ -110,6 +118,24 @@ def paint_surface(field: PatchedField, original: Field, views: Views, voxels: np
             col = np.einsum("pk,pkc->pc", w, out[nn]) / w.sum(axis=1, keepdims=True)
             patch[_local(spec, field.box, unseen)] = col
     return vox[seen]
+
+
+def _gone_from_what_stays(field: PatchedField, original: Field, flat: np.ndarray, gone: np.ndarray,
+                          margin: float) -> np.ndarray:
+    """Which voxels (flat grid indices inside ``field.box``) are in ``gone`` and further than ``margin``
+    voxels from the original's inner surface voxels outside ``gone`` (exact distance transform over the box)."""
+    gone = np.asarray(gone, dtype=bool)
+    inside = gone.ravel()[flat]
+    if not inside.any():
+        return inside
+    box = field.box
+    sdf = original.sdf_in(box)
+    stays = (sdf < 0) & (sdf > -original.trunc) & ~gone[box]  # its surface voxels, inside (outside lies
+    # the surface band of the part that goes, which M_i need not hold)
+    if stays.any():
+        far = ndimage.distance_transform_edt(~stays) > margin
+        inside &= far.reshape(-1)[_local(original.spec, box, flat)]
+    return inside
 
 
 def surface_points(field: Field, vox: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -178,7 +178,8 @@ class FitReconstructor:
             zone = resample_sdf(sdf, out_box, original, flip, zone_box, smooth=self.smooth)
         result = PatchedField(original, out_box, sdf, color)
         vox = cand if zone is None else _union_sorted(spec, out_box, cand, zone)
-        paint_surface(result, original, edited, vox, self.color, changed=zone, original_views=original_views)
+        paint_surface(result, original, edited, vox, self.color, changed=zone, original_views=original_views,
+                      gone=None if removed is None else removed.data)
         return mark_edited(result, original, out_box)
 
     # ------------------------------------------------------------------------------ step 1–3
