@@ -238,6 +238,16 @@ def zone_box_of(spec: GridSpec, trunc: float, flip: np.ndarray) -> tuple[slice, 
     hi = [min(int(i.max()) + 2 * r + 1, spec.resolution) for i in idx]
     return tuple(slice(a, b) for a, b in zip(lo, hi))
 
+
+def toggled(occ: np.ndarray, flip: np.ndarray, box: tuple[slice, slice, slice], spec: GridSpec) -> np.ndarray:
+    """``occ`` (a bool array over ``box``, changed in place) with the ``flip`` voxels (flat grid indices)
+    that lie in the box toggled."""
+    idx = np.stack(np.unravel_index(flip, spec.shape), axis=1) - np.array([sl.start for sl in box])
+    inb = np.all((idx >= 0) & (idx < np.array(occ.shape)), axis=1)
+    occ[tuple(idx[inb].T)] ^= True
+    return occ
+
+
 def resample_sdf(patch: np.ndarray, patch_box: tuple[slice, slice, slice], original: Field, flip: np.ndarray,
                  box: tuple[slice, slice, slice], redo: np.ndarray | None = None, smooth: float = 0.75
                  ) -> tuple[tuple[slice, slice, slice], np.ndarray]:
@@ -253,17 +263,13 @@ def resample_sdf(patch: np.ndarray, patch_box: tuple[slice, slice, slice], origi
     r = int(np.ceil(trunc / h)) + 2
     redo = flip if redo is None else redo
     idx = np.stack(np.unravel_index(redo, spec.shape), axis=1)
-    flips = np.stack(np.unravel_index(flip, spec.shape), axis=1)
     lo = np.array([sl.start for sl in box])
     zone = np.zeros(tuple(sl.stop - sl.start for sl in box), dtype=bool)
     for group in _clusters(idx, 2 * r):  # a handful of clusters, not voxels
         g_lo = np.maximum(idx[group].min(axis=0) - 2 * r, 0)
         g_hi = np.minimum(idx[group].max(axis=0) + 2 * r + 1, spec.resolution)
         g_box = tuple(slice(int(a), int(b)) for a, b in zip(g_lo, g_hi))
-        occ = original.sdf[g_box] < 0
-        local_flips = flips - g_lo
-        inb = np.all((local_flips >= 0) & (local_flips < g_hi - g_lo), axis=1)
-        occ[tuple(local_flips[inb].T)] ^= True  # every flip in the box, this cluster's or not
+        occ = toggled(original.sdf[g_box] < 0, flip, g_box, spec)  # every flip in the box, this cluster's or not
         local_idx = idx - g_lo
         d_out = ndimage.distance_transform_edt(~occ)
         d_in = ndimage.distance_transform_edt(occ)

@@ -76,6 +76,7 @@ from .carve import (
     bounding_box_of,
     kept_depth,
     resample_sdf,
+    toggled,
     zone_box_of,
 )
 from .color import ColorConfig, paint_surface
@@ -148,7 +149,7 @@ class FitReconstructor:
 
         def occ_hull(b: Box) -> np.ndarray:
             """The hull's occupancy over a box: the original's, carving's flips toggled."""
-            return _toggled(original.sdf_in(b) < 0, hull_flip, b, spec)
+            return toggled(original.sdf_in(b) < 0, hull_flip, b, spec)
 
         box = _union_box(spec, [_box_of(cand, spec)], pad=1)  # T holds every flip
         occ_h = occ_hull(box)
@@ -375,14 +376,6 @@ def _union_sorted(spec: GridSpec, box: Box, flat: np.ndarray, zone: tuple[Box, n
     mark[tuple(slice(z.start - b.start, z.stop - b.start) for z, b in zip(zbox, box))] |= zmask
     local = np.unravel_index(np.flatnonzero(mark), mark.shape)
     return np.ravel_multi_index(tuple(i + o for i, o in zip(local, lo)), spec.shape)
-
-
-def _toggled(occ: np.ndarray, flip: np.ndarray, box: Box, spec: GridSpec) -> np.ndarray:
-    """``occ`` (a bool array over ``box``) with the ``flip`` voxels (flat grid indices) in the box toggled."""
-    idx = np.stack(np.unravel_index(flip, spec.shape), axis=1) - np.array([sl.start for sl in box])
-    inb = np.all((idx >= 0) & (idx < np.array(occ.shape)), axis=1)
-    occ[tuple(idx[inb].T)] ^= True
-    return occ
 
 
 def _box_of(flat: np.ndarray, spec: GridSpec) -> Box:
