@@ -17,7 +17,8 @@ from preditor3d.cli import main
 from preditor3d.evaluate.geometry import SurfaceRef, restricted_chamfer, surface_samples
 from preditor3d.evaluate.report import ablation_table
 from preditor3d.evaluate.runner import run_bench
-from preditor3d.gtedit import load_case, make_cases
+from preditor3d.gtedit import bundled_mesh, load_case, make_case, make_cases
+from preditor3d.gtedit.cases import DEFAULT_MESHES, KINDS
 from preditor3d.asset import load_asset
 from preditor3d.types import GridSpec, Mask3D
 
@@ -31,11 +32,9 @@ _CASE_OBJECTS: list = []  # the loaded cases, shared by the module's fixtures
 def scores(tmp_path_factory):
     """Four cases of the standard set (same seeds as ``preditor3d bench``)."""
     root = tmp_path_factory.mktemp("cases")
-    meshes = [m for m, _ in CASES]
-    infos = make_cases(root, meshes=meshes, kinds=[k for _, k in CASES])
-    wanted = {f"{m}-{k}" for m, k in CASES}
-    cases = [load_case(i.dir) for i in infos if i.dir.name in wanted]
-    assert len(cases) == len(CASES)
+    # these four alone (make_cases would make all 16 of their meshes × kinds), with make_cases' seeds
+    cases = [load_case(make_case(bundled_mesh(m), k, root / f"{m}-{k}",
+                                 seed=100 * DEFAULT_MESHES.index(m) + KINDS.index(k)).dir) for m, k in CASES]
     _CASE_OBJECTS[:] = cases
     return run_bench(cases, resolutions=(96,), merges=("none", "copy", "average"), progress=False)
 
@@ -96,7 +95,7 @@ def test_score_reconstruction_fit_beats_the_hull_on_an_added_ball(tmp_path):
 
 
 def test_restricted_chamfer_of_a_mesh_with_itself_is_zero():
-    asset = load_asset(__import__("preditor3d.gtedit", fromlist=["bundled_mesh"]).bundled_mesh("alien"))
+    asset = load_asset(bundled_mesh("alien"))
     ref, samples = SurfaceRef.of(asset), surface_samples(asset, n=2000)
     spec = GridSpec.unit(32)
     empty = Mask3D(spec, np.zeros(spec.shape, bool))

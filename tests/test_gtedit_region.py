@@ -42,6 +42,31 @@ def test_sphere_mask_is_filled_and_tight():
     assert mesh_region_mask(sphere, spec, 2).count > mesh_region_mask(sphere, spec, 0).count
 
 
+def test_shell_is_exactly_the_centres_within_reach_of_a_sample():
+    """The distance-transform shortcut settles most voxels without the KD-tree: the shell must still be
+    exactly its definition (every centre within reach of a lattice sample), also for a mesh that leaves
+    the grid (its box clipped: the shortcut's bound does not hold there)."""
+    from scipy.spatial import cKDTree
+
+    from preditor3d.gtedit.region import _near_samples
+
+    spec = GridSpec.unit(40)
+    h = spec.voxel_size
+    for shift in (0.0, 0.45):  # inside the grid; then half out of it
+        torus = trimesh.creation.torus(0.25, 0.07)
+        torus.apply_translation([shift, 0.03, -0.02])
+        for margin in (0, 1, 3):
+            reach = (margin + np.sqrt(3) / 2) * h + 0.5 * h
+            pts = lattice_samples(torus.vertices, torus.faces, 0.5 * h)
+            pad = int(np.ceil(reach / h)) + 1
+            lo = np.clip(spec.to_index(pts.min(0)) - pad, 0, spec.resolution)
+            hi = np.clip(spec.to_index(pts.max(0)) + pad + 1, 0, spec.resolution)
+            got = _near_samples(pts, spec, lo, hi, reach)
+            box = np.argwhere(np.ones(tuple(hi - lo), dtype=bool))
+            want = (cKDTree(pts).query(spec.centers(box + lo))[0] <= reach).reshape(got.shape)
+            assert np.array_equal(got, want), (shift, margin)
+
+
 def test_open_surface_keeps_only_its_shell():
     spec = GridSpec.unit(32)
     quad = trimesh.Trimesh([[-0.2, 0, -0.2], [0.2, 0, -0.2], [0.2, 0, 0.2], [-0.2, 0, 0.2]], [[0, 1, 2], [0, 2, 3]])

@@ -241,6 +241,13 @@ def references(case, seed: int = 0) -> dict[str, Any]:
             "s_i": surface_samples(original, seed=seed), "s_t": surface_samples(truth, seed=seed + 1)}
 
 
+def _cached(refs: dict[Any, Any], key: Any, make: Callable[[], Any]) -> Any:
+    """``refs[key]``, made once: a case's true regions are the same for every merge mode and backend."""
+    if key not in refs:
+        refs[key] = make()
+    return refs[key]
+
+
 def score_case(case, merge: str = "average", resolution: int = 128, dilation: int = 2, theta: float = 0.5,
                regions: str = "change", detector=None, seed: int = 0, output: Path | None = None,
                refs: dict[str, Any] | None = None, reconstructor=None, extract: ExtractConfig = RAW) -> CaseScore:
@@ -265,8 +272,8 @@ def score_case(case, merge: str = "average", resolution: int = 128, dilation: in
     output = asset_from_parts([Part(k, m) for k, m in result.meshes.items()], frame=original.frame)
     spec = result.field_i.spec
     h = spec.voxel_size
-    region = region_mask(case, spec, margin_voxels=dilation + 3)
-    true_region = region_mask(case, spec, margin_voxels=1)
+    region = _cached(refs, ("region", spec, dilation + 3), lambda: region_mask(case, spec, margin_voxels=dilation + 3))
+    true_region = _cached(refs, ("region", spec, 1), lambda: region_mask(case, spec, margin_voxels=1))
     ref_i, ref_t, ref_o = refs["ref_i"], refs["ref_t"], SurfaceRef.of(output)
     s_i, s_t = refs["s_i"], refs["s_t"]
     s_o = surface_samples(output, seed=seed + 2)

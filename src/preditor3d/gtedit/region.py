@@ -53,15 +53,37 @@ def mesh_region_mask(mesh: trimesh.Trimesh, spec: GridSpec, margin_voxels: int =
     hi_i = np.clip(spec.to_index(pts.max(0)) + pad + 1, 0, spec.resolution)
     if np.any(hi_i <= lo_i):
         return Mask3D(spec, data)
-    axes = [np.arange(lo_i[a], hi_i[a]) for a in range(3)]
-    ii, jj, kk = np.meshgrid(*axes, indexing="ij")
-    centres = spec.centers(np.stack([ii.ravel(), jj.ravel(), kk.ravel()], 1))
-    dist, _ = cKDTree(pts).query(centres, k=1, distance_upper_bound=reach)
-    shell = (dist <= reach).reshape(ii.shape)
+    shell = _near_samples(pts, spec, lo_i, hi_i, reach)
     # Pad with one free layer so shells touching the box's border still enclose their inside.
     filled = ndimage.binary_fill_holes(np.pad(shell, 1))[1:-1, 1:-1, 1:-1]
     data[lo_i[0]:hi_i[0], lo_i[1]:hi_i[1], lo_i[2]:hi_i[2]] = filled
     return Mask3D(spec, data)
+
+
+def _near_samples(pts: np.ndarray, spec: GridSpec, lo_i: np.ndarray, hi_i: np.ndarray, reach: float) -> np.ndarray:
+    """Voxels of the index box [lo_i, hi_i) whose centre lies within ``reach`` of a sample, exactly.
+
+    A sample lies within √3/2·h of its own voxel's centre, so a centre at distance d (in voxels) from the
+    nearest sample-holding voxel's centre is between d − √3/2 and d + √3/2 voxels from the nearest
+    sample: the distance transform of the sample-holding voxels settles every voxel but a band √3 voxels
+    wide, and only that band is asked of the KD-tree (a whole box of queries took seconds on a body)."""
+    h = spec.voxel_size
+    shape = tuple(int(n) for n in hi_i - lo_i)
+    idx = spec.to_index(pts) - lo_i
+    if np.all((idx >= 0) & (idx < shape)):
+        held = np.ones(shape, dtype=bool)
+        held[idx[:, 0], idx[:, 1], idx[:, 2]] = False
+        d = ndimage.distance_transform_edt(held) * h  # centre to the nearest sample-holding voxel's centre
+        half = np.sqrt(3) / 2 * h
+        near = d + half <= reach
+        ask = ~near & (d - half <= reach)
+    else:  # samples beyond the grid (the box was clipped to it): the bound holds only for held voxels
+        near, ask = np.zeros(shape, dtype=bool), np.ones(shape, dtype=bool)
+    where = np.argwhere(ask)
+    if len(where):
+        dist, _ = cKDTree(pts).query(spec.centers(where + lo_i), k=1, distance_upper_bound=reach)
+        near[tuple(where.T)] = dist <= reach
+    return near
 
 
 def _concatenated(path: Path) -> trimesh.Trimesh:
