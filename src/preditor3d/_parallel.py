@@ -11,6 +11,8 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
 
+from ._signals import check_interrupted
+
 _LOCK = threading.Lock()
 _POOL: ThreadPoolExecutor | None = None
 _POOL_SIZE = 0
@@ -39,12 +41,18 @@ def _pool(size: int) -> ThreadPoolExecutor:
 
 def for_chunks(n: int, fn: Callable[[slice], None], step: int = 1 << 16) -> None:
     """Call ``fn(slice)`` for consecutive slices that cover ``range(n)`` (``step`` long), spread over the
-    pool; ``fn`` must write only its own slice of shared outputs. Exceptions reach the caller."""
+    pool; ``fn`` must write only its own slice of shared outputs. Exceptions reach the caller.
+
+    A Ctrl-C that something swallowed earlier (an import that catches everything) is raised again after
+    each chunk: the heavy loops all run through here, so it stops the run within a chunk's time rather
+    than at the end of the stage."""
     slices = [slice(s, min(s + step, n)) for s in range(0, n, step)]
     k = threads()
     if k <= 1 or len(slices) <= 1 or threading.current_thread().name.startswith("preditor3d"):
         for sl in slices:
             fn(sl)
+            check_interrupted()
         return
     for future in [_pool(k).submit(fn, sl) for sl in slices]:
         future.result()
+        check_interrupted()

@@ -18,7 +18,10 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from ._signals import check_interrupted
 from .types import Frame
+
+check_interrupted()  # trimesh's optional imports catch everything, a Ctrl-C during them too: stop here
 
 SUPPORTED_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".off", ".stl")
 #: sRGB albedo given to surfaces that carry no colour at all.

@@ -414,7 +414,7 @@ def _cmd_edit(args) -> int:
 
     import numpy as np
 
-    from .asset import load_asset, write_scene
+    from .asset import load_asset
     from .edit2d import EDITORS, ProvidedEditor
     from .config import EditConfig
     from .merge.config import MergeConfig
