@@ -45,7 +45,7 @@ def for_chunks(n: int, fn: Callable[[slice], None], step: int = 1 << 16) -> None
 
     A Ctrl-C that something swallowed earlier (an import that catches everything) is raised again after
     each chunk: the heavy loops all run through here, so it stops the run within a chunk's time rather
-    than at the end of the stage."""
+    than at the end of the stage; chunks not yet started are then cancelled."""
     slices = [slice(s, min(s + step, n)) for s in range(0, n, step)]
     k = threads()
     if k <= 1 or len(slices) <= 1 or threading.current_thread().name.startswith("preditor3d"):
@@ -53,6 +53,12 @@ def for_chunks(n: int, fn: Callable[[slice], None], step: int = 1 << 16) -> None
             fn(sl)
             check_interrupted()
         return
-    for future in [_pool(k).submit(fn, sl) for sl in slices]:
-        future.result()
-        check_interrupted()
+    futures = [_pool(k).submit(fn, sl) for sl in slices]
+    try:
+        for future in futures:
+            future.result()
+            check_interrupted()
+    except BaseException:  # an error or a Ctrl-C: the chunks not yet started are dropped, not run
+        for future in futures:
+            future.cancel()
+        raise
