@@ -2,10 +2,10 @@
 
 One walk through the app as a user: upload a shipped mesh, brush a mask on each of the 4 views, upload 4
 edited views (a ground-truth case's), run at resolution 64, get a valid GLB back, edit the result again
-(this time with a 2×2 sheet), download the recipe, and go back to step 0. Screenshots of each step go to
-a temporary folder, or, with ``PREDITOR3D_SCREENSHOTS=docs``, to docs/app-*.png (the README shows them:
-a test run never rewrites files of the checkout otherwise). Skips only where chromium or Playwright
-cannot run here.
+(this time with a 2×2 sheet), download the recipe, and go back to step 0. Screenshots of each step are
+taken with ``PREDITOR3D_SCREENSHOTS=docs`` into docs/app-*.png (the README shows them: a test run never
+rewrites files of the checkout otherwise), or with ``PREDITOR3D_SCREENSHOTS=<folder>`` into that folder.
+Skips only where chromium or Playwright cannot run here.
 """
 
 from __future__ import annotations
@@ -16,7 +16,6 @@ import os
 import re
 import shutil
 import struct
-import tempfile
 import time
 import zipfile
 from pathlib import Path
@@ -32,8 +31,8 @@ sync_api = pytest.importorskip("playwright.sync_api", reason="the browser test n
 from conftest import CHARACTER, served_app
 
 pytestmark = pytest.mark.filterwarnings("ignore::Warning:gradio.queueing")  # Gradio's own pandas notices
-DOCS = (Path(__file__).resolve().parent.parent / "docs" if os.environ.get("PREDITOR3D_SCREENSHOTS") == "docs"
-        else Path(tempfile.mkdtemp(prefix="preditor3d-app-shots-")))
+SHOTS = os.environ.get("PREDITOR3D_SCREENSHOTS")  # "docs": the README's pictures; a folder: there
+DOCS = Path(__file__).resolve().parent.parent / "docs" if SHOTS == "docs" else Path(SHOTS) if SHOTS else None
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
                  "--disable-sync", "--no-first-run"]
 ZOOM = 0.9  # the image editor shows the 256² view at 90 % in the middle of its canvas
@@ -178,7 +177,9 @@ def shot(page, name: str, top: str, bottom: str, below: float = 0) -> None:
     """Screenshot docs/app-<name>.png of the page from element ``top`` to element ``bottom`` (and ``below``
     pixels more)."""
     print(f"{time.monotonic() - T0[0]:6.1f} s  app-{name}.png")
-    DOCS.mkdir(exist_ok=True)
+    if DOCS is None:  # a plain test run takes none (each costs seconds on a software GL)
+        return
+    DOCS.mkdir(parents=True, exist_ok=True)
     a, b = page.locator(top).bounding_box(), page.locator(bottom).bounding_box()
     y0 = max(0.0, a["y"] - 8 + page.evaluate("window.scrollY"))
     y1 = b["y"] + b["height"] + 8 + below + page.evaluate("window.scrollY")
