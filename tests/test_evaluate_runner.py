@@ -17,8 +17,7 @@ from preditor3d.cli import main
 from preditor3d.evaluate.geometry import SurfaceRef, restricted_chamfer, surface_samples
 from preditor3d.evaluate.report import ablation_table
 from preditor3d.evaluate.runner import run_bench
-from preditor3d.gtedit import bundled_mesh, load_case, make_case, make_cases
-from preditor3d.gtedit.cases import DEFAULT_MESHES, KINDS
+from preditor3d.gtedit import bundled_mesh, load_case, make_cases
 from preditor3d.asset import load_asset
 from preditor3d.types import GridSpec, Mask3D
 
@@ -32,9 +31,10 @@ _CASE_OBJECTS: list = []  # the loaded cases, shared by the module's fixtures
 def scores(tmp_path_factory):
     """Four cases of the standard set (same seeds as ``preditor3d bench``)."""
     root = tmp_path_factory.mktemp("cases")
-    # these four alone (make_cases would make all 16 of their meshes × kinds), with make_cases' seeds
-    cases = [load_case(make_case(bundled_mesh(m), k, root / f"{m}-{k}",
-                                 seed=100 * DEFAULT_MESHES.index(m) + KINDS.index(k)).dir) for m, k in CASES]
+    # these four alone (not all 16 of their meshes × kinds), with the seeds they have in the whole set
+    infos = make_cases(root, meshes=[m for m, _ in CASES], only={f"{m}-{k}" for m, k in CASES})
+    cases = [load_case(i.dir) for i in infos]
+    assert [c.dir.name for c in cases] == [f"{m}-{k}" for m, k in CASES]
     _CASE_OBJECTS[:] = cases
     return run_bench(cases, resolutions=(96,), merges=("none", "copy", "average"), progress=False)
 

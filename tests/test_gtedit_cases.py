@@ -196,3 +196,17 @@ def test_make_cases_standard_set_subset(tmp_path):
     assert all(load_case(i.dir).info.kind == i.kind for i in infos)
     with pytest.raises(ValueError, match="kinds must be a non-empty subset"):
         make_cases(tmp_path, kinds=("paint",))
+
+
+def test_only_some_cases_are_made_with_the_seeds_of_the_whole_set(tmp_path):
+    from preditor3d.gtedit import case_plan
+
+    plan = case_plan(("alien", "duck"), kinds=("remove", "add"))
+    assert [(name, kind, seed) for _, name, kind, seed in plan] == [
+        ("alien-remove", "remove", 1), ("alien-add", "add", 3), ("duck-add", "add", 103)]
+    whole = make_cases(tmp_path / "whole", meshes=("alien", "duck"), kinds=("remove", "add"), size=48)
+    some = make_cases(tmp_path / "some", meshes=("alien", "duck"), kinds=("remove", "add"), size=48,
+                      only={"duck-add"})
+    assert [i.dir.name for i in some] == ["duck-add"] and not (tmp_path / "some" / "alien-add").exists()
+    same = next(i for i in whole if i.dir.name == "duck-add")
+    assert (some[0].dir / "case.json").read_text() == (same.dir / "case.json").read_text()

@@ -13,7 +13,7 @@ from conftest import CHARACTER, chamfer, concat, point_mesh_distance
 from preditor3d.asset import asset_from_parts, load_asset
 from preditor3d.edit2d import ProvidedEditor
 from preditor3d.merge import MergeConfig
-from preditor3d.pipeline import EditConfig, EditResult, render_views, run_edit
+from preditor3d.pipeline import EditConfig, EditResult, remerge, render_views, run_edit
 from preditor3d.render import render
 
 STAGES = ("render", "edit 2D", "regions 2D", "field", "reconstruct", "lift", "merge", "extract")
@@ -53,6 +53,25 @@ def test_result_holds_every_stage(hat_removal):
     assert r.field_i.spec.resolution == 64 and r.merged.spec == r.field_i.spec == r.field_e.spec
     assert r.m_i.count > 0 and r.decoded_region.count > 0
     assert r.regions.original.shape == masks.shape
+
+
+def test_remerge_is_a_run_with_that_merge(hat_removal):
+    """Merging an earlier run again (what the bench does for each merge mode) gives what a whole run with
+    that merge gives, to the bit; only merge and extract are timed anew."""
+    asset, views, edited, masks, gt, results = hat_removal
+    config = EditConfig(resolution=64, size=128, merge=MergeConfig(mode="average"), progress=False)
+    again = remerge(asset, results["none"], config)
+    fresh = results["average"]
+    assert list(again.meshes) == list(fresh.meshes)
+    for name, mesh in fresh.meshes.items():
+        np.testing.assert_array_equal(again.meshes[name].vertices, mesh.vertices)
+        np.testing.assert_array_equal(again.meshes[name].faces, mesh.faces)
+    np.testing.assert_array_equal(again.merged.sdf, fresh.merged.sdf)
+    np.testing.assert_array_equal(again.decoded_region.data, fresh.decoded_region.data)
+    assert tuple(again.timings) == STAGES
+    assert {k: again.timings[k] for k in STAGES[:6]} == {k: results["none"].timings[k] for k in STAGES[:6]}
+    with pytest.raises(ValueError, match="feature-space merge needs run_edit"):
+        remerge(asset, fresh, EditConfig(resolution=64, merge_space="features"))
 
 
 def test_the_reconstruction_is_told_what_goes_away(hat_removal):

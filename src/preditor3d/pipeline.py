@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import trimesh
@@ -118,17 +118,43 @@ def run_edit(asset: Asset, user_masks: np.ndarray, editor: Editor, detector: Reg
                 m_i, m_e = region.clip_masks(m_i, m_e)
         # 7. Merge (Alg. 1): of the decoded fields, or of GTR's feature grids (V_i from the original views)
         with clock("merge"):
-            if config.merge_space == "features":
-                merged, written = merge_features(reconstructor.reconstruct_views(views_i, spec), field_e, m_i, m_e,
-                                                 config.merge)
-            else:
-                merged, written = merge(field_i, field_e, m_i, m_e, config.merge)
-            if region is not None:
-                merged, written = region.clip_merged(merged, written, field_i)
+            v_i = reconstructor.reconstruct_views(views_i, spec) if config.merge_space == "features" else None
+            merged, written = _merged(field_i, field_e, m_i, m_e, config, region, v_i)
         # 8. Decode the mesh; keep the original triangles where nothing changed
         with clock("extract"):
-            keep = config.keep_original and config.merge.mode != "none"
-            meshes, decoded = assemble(asset, merged, field_i, keep_original=keep,
-                                       where=written.data, config=config.extract)
+            meshes, decoded = _decoded(asset, merged, written, field_i, config)
     return EditResult(meshes, views_i, views_e, regions, field_i, field_e, m_i, m_e, merged, decoded,
                       clock.timings)
+
+
+def remerge(asset: Asset, run: EditResult, config: EditConfig, region: "Region3D | None" = None) -> EditResult:
+    """Steps 7 and 8 again on an earlier run's fields and masks, with ``config``'s merge (of the decoded
+    fields): a comparison of merge modes without rendering, reconstructing and lifting each time. The
+    earlier steps' seconds are the run's."""
+    if config.merge_space != "fields":
+        raise ValueError("remerge merges decoded fields; a feature-space merge needs run_edit")
+    timings = {k: v for k, v in run.timings.items() if k not in ("merge", "extract")}
+    t = time.perf_counter()
+    merged, written = _merged(run.field_i, run.field_e, run.m_i, run.m_e, config, region)
+    timings["merge"], t = time.perf_counter() - t, time.perf_counter()
+    meshes, decoded = _decoded(asset, merged, written, run.field_i, config)
+    timings["extract"] = time.perf_counter() - t
+    return replace(run, meshes=meshes, merged=merged, decoded_region=decoded, timings=timings)
+
+
+def _merged(field_i: Field, field_e: Field, m_i: Mask3D, m_e: Mask3D, config: EditConfig,
+            region: "Region3D | None", v_i=None) -> tuple[Field, Mask3D]:
+    """Step 7: the merged field and the voxels it wrote (clipped to a 3D region when there is one)."""
+    if v_i is not None:
+        merged, written = merge_features(v_i, field_e, m_i, m_e, config.merge)
+    else:
+        merged, written = merge(field_i, field_e, m_i, m_e, config.merge)
+    if region is not None:
+        merged, written = region.clip_merged(merged, written, field_i)
+    return merged, written
+
+
+def _decoded(asset: Asset, merged: Field, written: Mask3D, field_i: Field, config: EditConfig):
+    """Step 8: the output's meshes and the region decoded from the merged field."""
+    keep = config.keep_original and config.merge.mode != "none"
+    return assemble(asset, merged, field_i, keep_original=keep, where=written.data, config=config.extract)

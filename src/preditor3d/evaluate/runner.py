@@ -33,7 +33,7 @@ from ..cameras import orbit_rig
 from ..edit2d import ProvidedEditor
 from ..extract.config import RAW, ExtractConfig
 from ..merge import MODES, MergeConfig
-from ..pipeline import EditConfig, run_edit
+from ..pipeline import EditConfig, remerge, run_edit
 from ..render import render
 from ..types import Views
 from .clip import edit_phrases
@@ -250,23 +250,33 @@ def _cached(refs: dict[Any, Any], key: Any, make: Callable[[], Any]) -> Any:
 
 def score_case(case, merge: str = "average", resolution: int = 128, dilation: int = 2, theta: float = 0.5,
                regions: str = "change", detector=None, seed: int = 0, output: Path | None = None,
-               refs: dict[str, Any] | None = None, reconstructor=None, extract: ExtractConfig = RAW) -> CaseScore:
+               refs: dict[str, Any] | None = None, reconstructor=None, extract: ExtractConfig = RAW,
+               reuse: bool = False) -> CaseScore:
     """Run the pipeline on one ground-truth case with the case's (disturbed) edited views; score it.
     ``output`` (a .glb path) keeps the edited mesh; ``refs`` are the case's :func:`references`.
     ``extract``: the patch's settings; by default the raw patch, since the scores are of the merge (the
-    artist's patch, the edit's default, is measured by :mod:`.output`)."""
+    artist's patch, the edit's default, is measured by :mod:`.output`). ``reuse``: the last run of the
+    same case, regions, resolution and reconstructor, kept in ``refs`` by the call before, is merged again
+    (:func:`~preditor3d.pipeline.remerge`) instead of run anew; its earlier stages' seconds are that run's."""
     from ..asset import write_scene
     from ..gtedit import region_mask
 
     detector = detector or make_detector(case, regions)
     refs = refs or references(case, seed)
     original = refs["original"]
-    views_e = case.edited_views()
-    views_i = render(original, views_e.rig)
     config = EditConfig(resolution=resolution, merge=MergeConfig(merge, dilation, theta), progress=False,
                         extract=extract)
-    result = run_edit(original, case.user_masks(), ProvidedEditor(views_e), detector, reconstructor, config=config,
-                      source=case.info.source_prompt, target=case.info.target_prompt, original_views=views_i)
+    key = (regions, resolution, id(reconstructor), extract)
+    last = refs.get("last run")
+    if reuse and last is not None and last[0] == key:
+        result = remerge(original, last[1], config)
+    else:
+        views_e = case.edited_views()
+        result = run_edit(original, case.user_masks(), ProvidedEditor(views_e), detector, reconstructor,
+                          config=config, source=case.info.source_prompt, target=case.info.target_prompt,
+                          original_views=render(original, views_e.rig))
+    if reuse:
+        refs["last run"] = (key, result)  # only the last: a run holds two fields of the grid
     if output is not None:
         write_scene(result.meshes, output)
     output = asset_from_parts([Part(k, m) for k, m in result.meshes.items()], frame=original.frame)
@@ -312,7 +322,7 @@ def run_bench(cases: Iterable, resolutions: Iterable[int] = (128,), merges: Iter
         detector = make_detector(case, r) if r == "given" else shared[r]
         glb = None if outputs is None else outputs / f"{case.dir.name}-{r}-{m}-{a}.glb"
         out.append(score_case(case, merge=m, resolution=a, regions=r, detector=detector, output=glb, refs=refs,
-                              **options))
+                              reuse=True, **options))
     return out
 
 
@@ -569,7 +579,7 @@ def bench_command(out: Path, meshes_dir: str | Path | None = None, resolutions: 
     ``output_checks``: what an artist gets (:mod:`.output`: open edges the edit added, patch triangles,
     kept triangles, validator, Blender) on every case and the rigged robot, at the first resolution
     (``quick``: one case, Blender on the robot only)."""
-    from ..gtedit import DEFAULT_MESHES, load_case, make_cases
+    from ..gtedit import DEFAULT_MESHES, case_plan, load_case, make_cases
     from ..segment import DETECTORS
     from ..weights import MissingWeightsError
 
@@ -603,7 +613,9 @@ def bench_command(out: Path, meshes_dir: str | Path | None = None, resolutions: 
             raise ValueError(f"meshes folder not found: {folder}")
         user, skipped = usable_meshes(folder)
         notes += skipped
-    infos = make_cases(out / "cases", meshes=bundled)
+    # quick: a third of the bundled cases (every third of the set, so each kind comes up), made alone
+    only = {name for k, (_, name, _, _) in enumerate(case_plan(bundled)) if k % 3 == 0} if quick else None
+    infos = make_cases(out / "cases", meshes=bundled, only=only)
     for j, mesh in enumerate(user):  # seeds as if all meshes were one list (make_cases: seed + 100·m + i)
         try:
             infos += make_cases(out / "cases", meshes=[mesh], seed=100 * (len(bundled) + j))
@@ -612,9 +624,6 @@ def bench_command(out: Path, meshes_dir: str | Path | None = None, resolutions: 
             for d in (out / "cases").glob(f"{mesh.stem}-*"):
                 if d.is_dir() and all(i.dir != d for i in infos):
                     shutil.rmtree(d)
-    if quick:  # a third of the bundled cases, all of the user's
-        names = {p.stem for p in user}
-        infos = [i for k, i in enumerate(infos) if k % 3 == 0 or i.dir.name.rsplit("-", 1)[0] in names]
     cases = [load_case(i.dir) for i in infos]
     usable, detectors = [], {}
     for r in regions:

@@ -40,8 +40,8 @@ only inside masks, on the object, farther than 3 px from that union.
 
 from __future__ import annotations
 
-from .cases import (BUNDLED, DEFAULT_MESHES, KINDS, LAYOUT, Case, CaseInfo, bundled_mesh, load_case,
+from .cases import (BUNDLED, DEFAULT_MESHES, KINDS, LAYOUT, Case, CaseInfo, bundled_mesh, case_plan, load_case,
                     make_case, make_cases, region_mask)
 
-__all__ = ["make_case", "make_cases", "load_case", "region_mask", "bundled_mesh", "Case", "CaseInfo",
+__all__ = ["make_case", "make_cases", "case_plan", "load_case", "region_mask", "bundled_mesh", "Case", "CaseInfo",
            "BUNDLED", "DEFAULT_MESHES", "KINDS", "LAYOUT"]

@@ -353,24 +353,32 @@ def make_case(mesh: str | Path, kind: EditKind, out_dir: str | Path, part: str |
     return CaseInfo.from_json(out, _json_ready(data))
 
 
-def make_cases(out_root: str | Path, meshes: tuple[str | Path, ...] | list[str | Path] | None = None,
-               kinds: tuple[str, ...] | list[str] = KINDS, seed: int = 0, size: int = 256) -> list[CaseInfo]:
-    """The standard case set: every mesh × every kind it supports (meshes with a single part only get
-    ``add``), written to ``out_root/<mesh>-<kind>/`` (existing case files there are overwritten).
-    Case i of mesh m gets seed ``seed + 100·m + i``, so the set is deterministic. Default meshes:
-    :data:`DEFAULT_MESHES` (bundled)."""
+def case_plan(meshes: tuple[str | Path, ...] | list[str | Path] | None = None,
+              kinds: tuple[str, ...] | list[str] = KINDS, seed: int = 0) -> list[tuple[Path, str, str, int]]:
+    """The standard case set as (mesh path, case name ``<mesh>-<kind>``, kind, seed), in order, without
+    making any: every mesh × every kind it supports (meshes with a single part only get ``add``); case i
+    of mesh m gets seed ``seed + 100·m + i``. Default meshes: :data:`DEFAULT_MESHES` (bundled)."""
     meshes = list(DEFAULT_MESHES if meshes is None else meshes)
     bad = [k for k in kinds if k not in KINDS]
     if bad or not kinds:
         raise ValueError(f"kinds must be a non-empty subset of {', '.join(KINDS)}, got {list(kinds)!r}")
-    root = Path(out_root)
-    infos = []
+    plan = []
     for m, mesh in enumerate(meshes):
         path = bundled_mesh(str(mesh)) if str(mesh) in BUNDLED else Path(mesh)
         name = str(mesh) if str(mesh) in BUNDLED else path.stem
         multi = len(part_groups(load_asset(path).part_names)) >= 2
         for i, kind in enumerate(KINDS):
-            if kind not in kinds or (kind != "add" and not multi):
-                continue
-            infos.append(make_case(path, kind, root / f"{name}-{kind}", seed=seed + 100 * m + i, size=size))
-    return infos
+            if kind in kinds and (kind == "add" or multi):
+                plan.append((path, f"{name}-{kind}", kind, seed + 100 * m + i))
+    return plan
+
+
+def make_cases(out_root: str | Path, meshes: tuple[str | Path, ...] | list[str | Path] | None = None,
+               kinds: tuple[str, ...] | list[str] = KINDS, seed: int = 0, size: int = 256,
+               only: "set[str] | None" = None) -> list[CaseInfo]:
+    """The standard case set (:func:`case_plan`), written to ``out_root/<mesh>-<kind>/`` (existing case
+    files there are overwritten); ``only``: just the cases of these names, with the seeds they have in
+    the whole set."""
+    root = Path(out_root)
+    return [make_case(path, kind, root / name, seed=s, size=size)
+            for path, name, kind, s in case_plan(meshes, kinds, seed) if only is None or name in only]
