@@ -1114,11 +1114,31 @@ def _signal_after(proc: subprocess.Popen, seconds: float, signum: int) -> tuple[
     return proc.returncode, out, err
 
 
+_HANDLERS_AT: list[float] = []
+
+
+def _handlers_installed_after() -> float:
+    """Seconds from spawning Python to its having run our signal handlers' module, here and now (the
+    slowest of 3). Before that Python's own handler answers Ctrl-C (a traceback), a window no code of
+    ours can close; it is about 0.05 s on a quiet machine, more on a loaded one."""
+    if not _HANDLERS_AT:
+        runs = []
+        for _ in range(3):
+            t = time.monotonic()
+            subprocess.run([sys.executable, "-c", "import preditor3d._signals"], check=True)
+            runs.append(time.monotonic() - t)
+        _HANDLERS_AT.append(max(runs))
+    return _HANDLERS_AT[0]
+
+
 @pytest.mark.parametrize("delay", [0.1, 0.2, 0.3, 0.4])
 def test_ctrl_c_at_start_up(u, delay):
-    """SIGINT while the process imports (trimesh's import used to swallow it and the run went on)."""
+    """SIGINT while the process imports (trimesh's import used to swallow it and the run went on; a
+    signal during the CLI's own imports escaped the console script as a traceback). The earliest signal
+    comes once the handlers can be in place, whatever this machine's load."""
     before = snapshot(u.tmp)
     out = u.tmp / "out.glb"
+    delay = max(delay, 1.5 * _handlers_installed_after())
     rc, stdout, err = _signal_after(_spawn_edit(u, out, "--resolution", "32"), delay, signal.SIGINT)
     _assert_interrupted(rc, stdout, err)
     assert snapshot(u.tmp) == before
