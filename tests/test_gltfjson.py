@@ -2,13 +2,12 @@
 
 import dataclasses
 import json
-import struct
 from pathlib import Path
 
 import pygltflib
 import pytest
 
-from preditor3d.gltfjson import glb_binary_chunk, gltf_from_dict
+from preditor3d.gltfjson import gltf_from_dict
 from preditor3d.meshfiles import gltf_json
 
 ASSETS = Path(__file__).resolve().parent.parent / "src" / "preditor3d" / "assets" / "meshes"
@@ -84,13 +83,3 @@ def test_a_value_of_the_wrong_kind_raises():
         gltf_from_dict({"nodes": [{"mesh": "zero"}]})
     with pytest.raises((TypeError, ValueError, AttributeError)):
         gltf_from_dict({"nodes": [[0]]})
-
-
-def test_the_binary_chunk_is_pygltflibs():
-    for path in SHIPPED:
-        data = path.read_bytes()
-        assert glb_binary_chunk(data) == pygltflib.GLTF2.load_from_bytes(data).binary_blob(), path.name
-    head = json.dumps({"asset": {"version": "2.0"}}).encode()
-    head += b" " * (-len(head) % 4)
-    glb = b"glTF" + struct.pack("<II", 2, 12 + 8 + len(head)) + struct.pack("<II", len(head), 0x4E4F534A) + head
-    assert glb_binary_chunk(glb) is None

@@ -134,3 +134,28 @@ def test_glb_export_is_float32_and_finite(tmp_path):
     write_scene({"box": m}, out)
     doc = json.loads(out.read_bytes()[20:20 + struct.unpack_from("<I", out.read_bytes(), 12)[0]])
     assert "Infinity" not in json.dumps(doc) and "NaN" not in json.dumps(doc)
+
+
+def test_the_glb_binary_chunk_is_pygltflibs(tmp_path):
+    """gltf_container reads a GLB once for its JSON and its BIN chunk: the chunk pygltflib keeps; a
+    .gltf and a GLB without one have none."""
+    import pygltflib
+
+    from preditor3d.meshfiles import gltf_container
+
+    shipped = sorted(BUNDLED.rglob("*.glb"))
+    assert len(shipped) >= 6
+    for path in shipped:
+        doc, binary = gltf_container(path)
+        assert doc["asset"]["version"] == "2.0"
+        assert binary == pygltflib.GLTF2.load_from_bytes(path.read_bytes()).binary_blob(), path.name
+    head = json.dumps({"asset": {"version": "2.0"}}).encode()
+    head += b" " * (-len(head) % 4)
+    bare = tmp_path / "bare.glb"
+    bare.write_bytes(b"glTF" + struct.pack("<II", 2, 20 + len(head)) + struct.pack("<II", len(head), 0x4E4F534A)
+                     + head)
+    assert gltf_container(bare) == ({"asset": {"version": "2.0"}}, None)
+    text = tmp_path / "a.gltf"
+    text.write_text(json.dumps({"asset": {"version": "2.0"}}))
+    assert gltf_container(text) == ({"asset": {"version": "2.0"}}, None)
+    assert gltf_container(tmp_path / "a.obj") == (None, None)

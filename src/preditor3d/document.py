@@ -131,20 +131,19 @@ def read_document(path: Path) -> Document:
     """Read a .glb or .gltf into one-blob form: external and data-URI buffers and images go into it."""
     import pygltflib
 
-    from .gltfjson import glb_binary_chunk, gltf_from_dict
-    from .meshfiles import MeshFileError, gltf_json
+    from .gltfjson import gltf_from_dict
+    from .meshfiles import MeshFileError, gltf_container
 
     path = Path(path)
     try:
-        source_json = gltf_json(path)
+        source_json, binary = gltf_container(path)
     except MeshFileError as exc:
         raise DocumentError(str(exc)) from None
     if source_json is None:
         raise DocumentError(f"{path.name} is not a glTF document (.glb or .gltf)")
     try:
         gltf = gltf_from_dict(source_json)
-        if path.suffix.lower() == ".glb":
-            gltf.set_binary_blob(glb_binary_chunk(path.read_bytes()))
+        gltf.set_binary_blob(binary)
     except Exception as exc:  # a JSON value of the wrong kind somewhere: many kinds of error
         raise DocumentError(f"cannot read {path.name} as a glTF document ({type(exc).__name__}: {exc})"
                             .splitlines()[0]) from None
@@ -169,7 +168,7 @@ def read_document(path: Path) -> Document:
         view.buffer = 0
     gltf.buffers = [pygltflib.Buffer(byteLength=len(blob))]
     doc = Document(gltf, blob, source_json)
-    for k, node in enumerate((source_json or {}).get("nodes") or []):
+    for k, node in enumerate(source_json.get("nodes") or []):
         if isinstance(node, dict) and isinstance(node.get("weights"), list):
             doc.node_weights[k] = list(node["weights"])
     for img in gltf.images:

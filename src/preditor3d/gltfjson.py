@@ -15,14 +15,11 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import struct
 import typing
 from typing import Any, Callable
 
 import pygltflib
 
-_GLB_MAGIC = b"glTF"
-_JSON_CHUNK, _BIN_CHUNK = 0x4E4F534A, 0x004E4942
 Decoder = Callable[[Any], Any]
 
 
@@ -34,18 +31,6 @@ def gltf_from_dict(doc: dict[str, Any]) -> pygltflib.GLTF2:
             if prim.attributes:
                 prim.attributes = pygltflib.Attributes(**prim.attributes)
     return gltf
-
-
-def glb_binary_chunk(data: bytes) -> bytes | None:
-    """The BIN chunk of a GLB file's bytes (the last one, as pygltflib keeps it), or None."""
-    length = min(struct.unpack_from("<I", data, 8)[0], len(data))
-    index, found = 12, None
-    while index + 8 <= length:
-        size, kind = struct.unpack_from("<II", data, index)
-        if kind == _BIN_CHUNK:
-            found = data[index + 8:index + 8 + size]
-        index += 8 + size
-    return found
 
 
 def _decode(cls: type, value: dict[str, Any]) -> Any:

@@ -52,6 +52,12 @@ def _local_uri(uri: str) -> str | None:
 
 def gltf_json(path: Path) -> dict | None:
     """The glTF JSON of a .glb or .gltf file, with the container checked; None for other formats."""
+    return gltf_container(path)[0]
+
+
+def gltf_container(path: Path) -> tuple[dict | None, bytes | None]:
+    """The glTF JSON and the GLB's binary chunk (None in a .gltf, or a GLB without one) of a file, read
+    once, with the container checked; (None, None) for other formats."""
     suffix = path.suffix.lower()
     name = path.name
     if suffix == ".glb":
@@ -69,10 +75,11 @@ def gltf_json(path: Path) -> dict | None:
         if chunk_type != 0x4E4F534A or 20 + chunk_len > len(data):
             raise MeshFileError(f"{name} is damaged: its first chunk is not a complete JSON chunk")
         text = data[20:20 + chunk_len]
+        binary = _glb_binary_chunk(data, length)
     elif suffix == ".gltf":
-        text = path.read_bytes()
+        text, binary = path.read_bytes(), None
     else:
-        return None
+        return None, None
     try:
         doc = json.loads(text.decode("utf-8").rstrip(" \x00"))
     except UnicodeDecodeError:
@@ -82,7 +89,18 @@ def gltf_json(path: Path) -> dict | None:
                             f"{exc.colno}: {exc.msg})") from None
     if not isinstance(doc, dict):
         raise MeshFileError(f"{name} is damaged: its glTF JSON is not an object")
-    return doc
+    return doc, binary
+
+
+def _glb_binary_chunk(data: bytes, length: int) -> bytes | None:
+    """The BIN chunk of a GLB's bytes (the last one, as pygltflib keeps it), or None."""
+    index, found = 12, None
+    while index + 8 <= length:
+        size, kind = struct.unpack_from("<II", data, index)
+        if kind == 0x004E4942:
+            found = data[index + 8:index + 8 + size]
+        index += 8 + size
+    return found
 
 
 def _mtl_libraries(obj: Path) -> list[str]:
