@@ -6,6 +6,8 @@ script's import line as a traceback and exit status -2, before ``cli.main`` coul
 
 from __future__ import annotations
 
+import sys
+
 from ._signals import install_signal_handlers
 
 install_signal_handlers()
@@ -16,25 +18,11 @@ def main() -> int:
     try:
         from .cli import main as run
     except BaseException:  # a KeyboardInterrupt, or an ImportError that a signal mid-import became
-        from ._signals import interrupted_by
+        from ._signals import exit_now, interrupted_by, interrupted_status
 
         if interrupted_by() is None:
             raise
-        _exit_interrupted()
+        name, code = interrupted_status()
+        print(f"preditor3d: {name}; nothing was written", file=sys.stderr)  # nothing could have been yet
+        exit_now(code)
     return run()
-
-
-def _exit_interrupted() -> None:
-    """End the process as ``cli`` does after a signal, with nothing written yet (nothing could have been)."""
-    import os
-    import signal
-    import sys
-
-    from ._signals import interrupted_by
-
-    for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, signal.SIG_IGN)
-    term = interrupted_by() == signal.SIGTERM
-    print(f"preditor3d: {'terminated' if term else 'interrupted'}; nothing was written", file=sys.stderr)
-    sys.stderr.flush()
-    os._exit(143 if term else 130)

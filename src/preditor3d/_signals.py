@@ -51,3 +51,23 @@ def check_interrupted() -> None:
     """Raise ``KeyboardInterrupt`` if a signal arrived earlier, even if its exception was swallowed."""
     if _received:
         raise KeyboardInterrupt
+
+
+def interrupted_status() -> tuple[str, int]:
+    """The word and exit status for the first signal received: terminated and 143 for SIGTERM, else
+    interrupted and 130."""
+    return ("terminated", 143) if interrupted_by() == signal.SIGTERM else ("interrupted", 130)
+
+
+def exit_now(code: int) -> None:
+    """End the console command here with ``code``, once its one line is printed: further signals are
+    ignored and nothing half-finished is torn down (interpreter shutdown after an interrupt in the middle
+    of a stage could free extension objects, Embree scenes, in an order that crashes, and a further Ctrl-C
+    during it would print a traceback)."""
+    import os
+
+    for s in SIGNALS:
+        signal.signal(s, signal.SIG_IGN)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

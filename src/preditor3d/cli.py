@@ -722,28 +722,15 @@ def main(argv: list[str] | None = None) -> int:
 
 def _interrupted(argv: list[str] | None, n_written: int) -> int:
     """The one line and exit status (130, 143 for SIGTERM) of a run a signal stopped."""
-    import signal
-
-    from ._signals import interrupted_by
+    from ._signals import exit_now, interrupted_status
     from .safeio import written_outputs
 
-    signum = interrupted_by()
-    name = "terminated" if signum == signal.SIGTERM else "interrupted"
+    name, code = interrupted_status()
     done = written_outputs()[n_written:]  # a signal during or after the moves: the output is there
     print(f"preditor3d: {name}; " + (f"{done[-1]} had already been written in full" if done
                                      else "nothing was written"), file=sys.stderr)
-    code = 143 if signum == signal.SIGTERM else 130
-    if argv is None:  # the console command: end here, with nothing half-finished left to tear down
-        # (the staging folders are gone already). Interpreter shutdown after an interrupt in the middle
-        # of a stage could free extension objects (Embree scenes) in an order that crashes, and a
-        # further Ctrl-C during it would print a traceback.
-        for s in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(s, signal.SIG_IGN)
-        sys.stdout.flush()
-        sys.stderr.flush()
-        import os
-
-        os._exit(code)
+    if argv is None:  # the console command (the staging folders are gone already)
+        exit_now(code)
     return code
 
 
