@@ -133,13 +133,12 @@ def remerge(asset: Asset, run: EditResult, config: EditConfig, region: "Region3D
     earlier steps' seconds are the run's."""
     if config.merge_space != "fields":
         raise ValueError("remerge merges decoded fields; a feature-space merge needs run_edit")
-    timings = {k: v for k, v in run.timings.items() if k not in ("merge", "extract")}
-    t = time.perf_counter()
-    merged, written = _merged(run.field_i, run.field_e, run.m_i, run.m_e, config, region)
-    timings["merge"], t = time.perf_counter() - t, time.perf_counter()
-    meshes, decoded = _decoded(asset, merged, written, run.field_i, config)
-    timings["extract"] = time.perf_counter() - t
-    return replace(run, meshes=meshes, merged=merged, decoded_region=decoded, timings=timings)
+    clock = _Clock(tqdm(total=2, disable=True))
+    with clock("merge"):
+        merged, written = _merged(run.field_i, run.field_e, run.m_i, run.m_e, config, region)
+    with clock("extract"):
+        meshes, decoded = _decoded(asset, merged, written, run.field_i, config)
+    return replace(run, meshes=meshes, merged=merged, decoded_region=decoded, timings={**run.timings, **clock.timings})
 
 
 def _merged(field_i: Field, field_e: Field, m_i: Mask3D, m_e: Mask3D, config: EditConfig,
